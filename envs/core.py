@@ -1,0 +1,127 @@
+"""The one environment API every pemjax environment implements.
+
+Arrays, not dicts: observations are ``[N, obs_dim]`` (each agent's observation zero-padded to the
+largest agent's size, see ``obs_mask``), rewards ``[N]``, flags ``[N]`` bools, actions
+``[N, action_dim]`` floats (continuous) or ``[N]`` ints (discrete). Heterogeneous agents are
+described by the static tuples ``obs_dims`` / ``action_dims``; the masks derived from them tell the
+trainer which entries of the padded arrays are real.
+"""
+from __future__ import annotations
+
+from typing import Any, Dict, Tuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Info = Dict[str, Any]
+
+
+class MultiAgentEnv:
+    """Base class. Subclasses set the static metadata in ``__init__`` and implement
+    ``reset`` / ``step``; ``global_state`` defaults to the concatenation of all observations."""
+
+    #: short registry name, e.g. "spread"
+    name: str = "env"
+    num_agents: int
+    #: per-agent observation sizes (before padding)
+    obs_dims: Tuple[int, ...]
+    #: per-agent action sizes: number of actions (discrete) or vector length (continuous)
+    action_dims: Tuple[int, ...]
+    continuous: bool
+    #: episode length at which an episode is truncated
+    max_steps: int
+    #: bounds of continuous actions (actions outside are clipped by the environment)
+    action_low: float = 0.0
+    action_high: float = 1.0
+    agent_names: Tuple[str, ...] = ()
+
+    # ---- derived static metadata -------------------------------------------------------
+    @property
+    def obs_dim(self) -> int:
+        return max(self.obs_dims)
+
+    @property
+    def action_dim(self) -> int:
+        return max(self.action_dims)
+
+    @property
+    def heterogeneous(self) -> bool:
+        return len(set(self.obs_dims)) > 1 or len(set(self.action_dims)) > 1
+
+    @property
+    def obs_mask(self) -> np.ndarray:
+        """``[N, obs_dim]`` bool: True where the padded observation entry is real."""
+        return np.arange(self.obs_dim)[None, :] < np.asarray(self.obs_dims)[:, None]
+
+    @property
+    def action_mask(self) -> np.ndarray:
+        """``[N, action_dim]`` bool: valid action entries (continuous) / valid actions (discrete)."""
+        return np.arange(self.action_dim)[None, :] < np.asarray(self.action_dims)[:, None]
+
+    @property
+    def global_state_dim(self) -> int:
+        return self.num_agents * self.obs_dim
+
+    # ---- the API -------------------------------------------------------------------------
+    def reset(self, key: jax.Array) -> Tuple[jax.Array, Any]:
+        raise NotImplementedError
+
+    def step(self, key: jax.Array, state: Any, actions: jax.Array):
+        """Returns ``(obs, state, reward, terminated, truncated, info)``."""
+        raise NotImplementedError
+
+    def global_state(self, state: Any) -> jax.Array:
+        """Input of the centralized critic. Default: all agents' (padded) observations, flat."""
+        return self.observe(state).reshape(-1)
+
+    def observe(self, state: Any) -> jax.Array:
+        raise NotImplementedError
+
+    # ---- helpers for subclasses ------------------------------------------------------------
+    def check_actions(self, actions) -> jax.Array:
+        """Validate shape/dtype at trace time; return the actions as a JAX array.
+
+        Continuous: float ``[N, action_dim]``; non-finite entries are replaced by 0 and
+        out-of-range ones clipped to ``[action_low, action_high]`` (documented behaviour: NaN or
+        inf actions never produce NaN observations). Discrete: integer ``[N]``; out-of-range
+        indices are clipped to the agent's valid range."""
+        actions = jnp.asarray(actions)
+        n = self.num_agents
+        if self.continuous:
+            expected = (n, self.action_dim)
+            if actions.shape != expected:
+                raise ValueError(
+                    f"{self.name}: continuous actions must have shape {expected} (agents, action_dim); "
+                    f"got {actions.shape}")
+            if not jnp.issubdtype(actions.dtype, jnp.floating):
+                raise TypeError(
+                    f"{self.name}: continuous actions must be floats of shape {expected}; got dtype {actions.dtype}")
+            actions = jnp.where(jnp.isfinite(actions), actions, 0.0)
+            return jnp.clip(actions, self.action_low, self.action_high)
+        expected = (n,)
+        if actions.shape != expected:
+            raise ValueError(
+                f"{self.name}: discrete actions must have shape {expected} (one int per agent); got {actions.shape}")
+        if not jnp.issubdtype(actions.dtype, jnp.integer):
+            raise TypeError(
+                f"{self.name}: discrete actions must be integers of shape {expected}; got dtype {actions.dtype}")
+        return jnp.clip(actions, 0, jnp.asarray(self.action_dims) - 1)
+
+    def sample_actions(self, key: jax.Array) -> jax.Array:
+        """Uniform random valid actions, in the environment's own format."""
+        if self.continuous:
+            a = jax.random.uniform(key, (self.num_agents, self.action_dim),
+                                   minval=self.action_low, maxval=self.action_high)
+            return jnp.where(self.action_mask, a, 0.0)
+        u = jax.random.uniform(key, (self.num_agents,))
+        return jnp.floor(u * jnp.asarray(self.action_dims)).astype(jnp.int32)
+
+    def pad_obs(self, per_agent) -> jax.Array:
+        """Stack a list of per-agent observation vectors into ``[N, obs_dim]`` with zero padding."""
+        return jnp.stack([jnp.pad(o, (0, self.obs_dim - o.shape[0])) for o in per_agent])
+
+    def __repr__(self) -> str:
+        kind = "continuous" if self.continuous else "discrete"
+        return (f"{type(self).__name__}(name={self.name!r}, num_agents={self.num_agents}, {kind}, "
+                f"obs_dims={self.obs_dims}, action_dims={self.action_dims}, max_steps={self.max_steps})")

@@ -1,0 +1,49 @@
+"""``envs.make(name, **kwargs)``: the one way to build an environment by name."""
+from __future__ import annotations
+
+import importlib
+import inspect
+from typing import Callable, Dict, Tuple
+
+# name -> ("module:factory", fixed keyword arguments). Factories are imported lazily so that
+# optional environments (brax) cost nothing when unused.
+_REGISTRY: Dict[str, Tuple[str, dict]] = {}
+
+
+def register(name: str, target: str, **fixed) -> None:
+    _REGISTRY[name] = (target, fixed)
+
+
+def registered() -> Tuple[str, ...]:
+    """Names accepted by :func:`make`, sorted."""
+    return tuple(sorted(_REGISTRY))
+
+
+def _factory(name: str) -> Tuple[Callable, dict]:
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown environment {name!r}; valid names: {', '.join(registered())}")
+    target, fixed = _REGISTRY[name]
+    module, attr = target.split(":")
+    return getattr(importlib.import_module(module), attr), fixed
+
+
+def valid_kwargs(name: str) -> Tuple[str, ...]:
+    fn, fixed = _factory(name)
+    params = inspect.signature(fn).parameters
+    return tuple(p for p in params if p not in fixed and p != "self")
+
+
+def make(name: str, **kwargs):
+    """Build the environment registered as ``name``. Unknown names or keywords raise a one-line
+    ``ValueError`` listing the valid choices."""
+    fn, fixed = _factory(name)
+    allowed = valid_kwargs(name)
+    bad = [k for k in kwargs if k not in allowed]
+    if bad:
+        raise ValueError(f"environment {name!r} got unknown keyword(s) {', '.join(map(repr, bad))}; "
+                         f"valid keywords: {', '.join(allowed) or '(none)'}")
+    return fn(**fixed, **kwargs)
+
+
+register("spread", "envs.mpe.spread:SimpleSpread")
+register("reference", "envs.mpe.reference:SimpleReference")

@@ -1,0 +1,327 @@
+"""Training configuration: frozen dataclasses, validated before anything compiles.
+
+Per-environment defaults (HARL's MPE settings etc.) live in ``pemjax/configs/<env>.toml``; code
+holds only generic defaults. ``load_config(env, algo, overrides)`` resolves: dataclass defaults <
+algorithm defaults < env file < explicit overrides.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Dict, Mapping, Optional, Tuple
+
+CONFIG_DIR = Path(__file__).parent / "configs"
+
+ALGOS = ("happo", "haa2c", "mappo", "pem_happo", "pem_haa2c", "pem_mappo")
+PEM_MODES = ("off", "scalar", "gradient")
+PEM_ROLES = ("paper", "pnm")
+ACTIVATIONS = ("relu", "tanh")
+
+
+class ConfigError(ValueError):
+    """A bad configuration value; the message names the key, the value and what is allowed."""
+
+
+@dataclass(frozen=True)
+class PEMConfig:
+    #: off = plain entropy bonus (paper Eq. 1); scalar = Eq. 11-15 filter of entropy increments;
+    #: gradient = positive-negative momentum on the entropy gradient (see docs/PEM.md)
+    mode: str = "off"
+    #: scalar mode only: "paper" (Eq. 12-13 as written) or "pnm" (Xie et al.'s buffers)
+    roles: str = "paper"
+    #: momentum of the odd/even buffers, in [0, 1)
+    beta: float = 0.9
+    #: gradient mode: PNM's combination coefficient; None = use beta (the paper has one beta)
+    beta0: Optional[float] = None
+    #: multiplies the PEM term (Eq. 15 has none: 1.0)
+    coef: float = 1.0
+
+
+@dataclass(frozen=True)
+class Config:
+    env: str = "spread"
+    #: keyword arguments for envs.make (e.g. {"continuous": False})
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    algo: str = "pem_happo"
+    seeds: int = 1
+    seed: int = 0
+    #: environment steps per seed (each step of one parallel environment counts once)
+    total_steps: int = 2_000_000
+    num_envs: int = 20
+    rollout_len: int = 200
+    ppo_epoch: int = 5
+    num_minibatch: int = 1
+    critic_epoch: int = 5
+    critic_num_minibatch: int = 1
+    clip: float = 0.2
+    entropy_coef: float = 0.01
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    actor_lr: float = 5e-4
+    critic_lr: float = 5e-4
+    adam_eps: float = 1e-5
+    max_grad_norm: float = 10.0
+    hidden: Tuple[int, ...] = (128, 128)
+    activation: str = "relu"
+    layer_norm: bool = True
+    #: HARL's Gaussian std parametrisation: std = sigmoid(log_std / std_x) * std_y, log_std init std_x
+    std_x_coef: float = 1.0
+    std_y_coef: float = 0.5
+    huber_delta: float = 10.0
+    use_huber: bool = True
+    value_clip: bool = True
+    value_norm: bool = True
+    value_loss_coef: float = 1.0
+    #: how per-agent rewards become the team reward the critic learns: "mean" or "sum"
+    reward_reduce: str = "mean"
+    #: deterministic evaluation every this many iterations (and always at the end)
+    eval_every: int = 10
+    eval_episodes: int = 32
+    pem: PEMConfig = field(default_factory=PEMConfig)
+
+    # ---- derived ---------------------------------------------------------------------------
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.rollout_len
+
+    @property
+    def num_iterations(self) -> int:
+        return max(1, math.ceil(self.total_steps / self.batch_size))
+
+    @property
+    def sequential(self) -> bool:
+        return self.algo_base in ("happo", "haa2c")
+
+    @property
+    def algo_base(self) -> str:
+        return self.algo.removeprefix("pem_")
+
+    def to_dict(self) -> Dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["env_kwargs"] = dict(self.env_kwargs)
+        d["hidden"] = list(self.hidden)
+        return d
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+
+# Algorithm defaults: the PEM variants switch PEM on with the paper's reading (scalar, Eq. 15).
+ALGO_DEFAULTS: Dict[str, Dict[str, Any]] = {
+    "happo": {"pem": {"mode": "off"}},
+    "haa2c": {"pem": {"mode": "off"}},
+    "mappo": {"pem": {"mode": "off"}},
+    "pem_happo": {"pem": {"mode": "scalar"}},
+    "pem_haa2c": {"pem": {"mode": "scalar"}},
+    "pem_mappo": {"pem": {"mode": "scalar"}},
+}
+
+
+def _fail(key: str, value: Any, allowed: str) -> None:
+    raise ConfigError(f"config: {key}={value!r} is invalid; {allowed}")
+
+
+def _coerce(key: str, value: Any, typ: Any) -> Any:
+    """Coerce CLI/TOML values to the field's type; wrong types are a ConfigError."""
+    if typ in (int, "int"):
+        if isinstance(value, bool):
+            _fail(key, value, "expected an integer")
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        if isinstance(value, str):
+            try:
+                f = float(value)
+            except ValueError:
+                _fail(key, value, "expected an integer")
+            if not f.is_integer():
+                _fail(key, value, "expected an integer")
+            return int(f)
+        if not isinstance(value, int):
+            _fail(key, value, "expected an integer")
+        return value
+    if typ in (float, "float"):
+        if isinstance(value, bool):
+            _fail(key, value, "expected a number")
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            _fail(key, value, "expected a number")
+    if typ in (bool, "bool"):
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
+            return value.lower() in ("true", "1", "yes")
+        _fail(key, value, "expected true or false")
+    if typ in (str, "str"):
+        if not isinstance(value, str):
+            _fail(key, value, "expected a string")
+        return value
+    return value
+
+
+_TYPES = {"int": int, "float": float, "bool": bool, "str": str}
+
+
+def _field_type(f) -> Any:
+    t = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+    t = t.replace("Optional[", "").rstrip("]")
+    return _TYPES.get(t, t)
+
+
+def _apply(base, overrides: Mapping[str, Any], prefix: str = ""):
+    """Return ``base`` with ``overrides`` applied; unknown keys are a ConfigError."""
+    names = {f.name: f for f in fields(base)}
+    changes: Dict[str, Any] = {}
+    for key, value in overrides.items():
+        full = prefix + key
+        if key not in names:
+            valid = ", ".join(prefix + n for n in names)
+            raise ConfigError(f"config: unknown key {full!r}; valid keys: {valid}")
+        f = names[key]
+        if key == "pem":
+            if isinstance(value, PEMConfig):
+                changes[key] = value
+                continue
+            if not isinstance(value, Mapping):
+                _fail(full, value, "expected a table of pem.* keys")
+            changes[key] = _apply(getattr(base, key) if not changes.get(key) else changes[key], value, "pem.")
+        elif key == "env_kwargs":
+            if not isinstance(value, Mapping):
+                _fail(full, value, "expected a table of environment keywords")
+            changes[key] = dict(value)
+        elif key == "hidden":
+            if isinstance(value, str):
+                value = [v for v in value.replace(",", " ").split() if v]
+            try:
+                changes[key] = tuple(_coerce(full, v, int) for v in value)
+            except TypeError:
+                _fail(full, value, "expected a list of layer widths, e.g. [128, 128]")
+        elif key == "beta0" and value is None:
+            changes[key] = None
+        else:
+            changes[key] = _coerce(full, value, _field_type(f))
+    return dataclasses.replace(base, **changes)
+
+
+def validate(cfg: Config) -> Config:
+    """Raise ConfigError naming the first impossible value. Cheap: imports envs only."""
+    import envs
+
+    if cfg.env not in envs.registered():
+        _fail("env", cfg.env, f"valid environments: {', '.join(envs.registered())}")
+    allowed_kw = envs.registry.valid_kwargs(cfg.env)
+    for k in cfg.env_kwargs:
+        if k not in allowed_kw:
+            _fail(f"env_kwargs.{k}", cfg.env_kwargs[k], f"valid keywords for {cfg.env}: {', '.join(allowed_kw)}")
+    if cfg.algo not in ALGOS:
+        _fail("algo", cfg.algo, f"valid algorithms: {', '.join(ALGOS)}")
+    for key in ("seeds", "total_steps", "num_envs", "rollout_len", "ppo_epoch", "num_minibatch",
+                "critic_epoch", "critic_num_minibatch", "eval_every", "eval_episodes"):
+        v = getattr(cfg, key)
+        if v < 1:
+            _fail(key, v, "must be a positive integer (>= 1)")
+    for key in ("actor_lr", "critic_lr", "adam_eps", "max_grad_norm", "huber_delta", "std_x_coef", "std_y_coef"):
+        v = getattr(cfg, key)
+        if not (v > 0 and math.isfinite(v)):
+            _fail(key, v, "must be a finite number > 0")
+    if not (0 < cfg.clip < 1):
+        _fail("clip", cfg.clip, "must lie in (0, 1)")
+    for key in ("gamma", "gae_lambda"):
+        v = getattr(cfg, key)
+        if not (0 <= v <= 1):
+            _fail(key, v, "must lie in [0, 1]")
+    if not (cfg.entropy_coef >= 0 and math.isfinite(cfg.entropy_coef)):
+        _fail("entropy_coef", cfg.entropy_coef, "must be a finite number >= 0")
+    if not (cfg.value_loss_coef >= 0 and math.isfinite(cfg.value_loss_coef)):
+        _fail("value_loss_coef", cfg.value_loss_coef, "must be a finite number >= 0")
+    if cfg.batch_size % cfg.num_minibatch:
+        _fail("num_minibatch", cfg.num_minibatch,
+              f"must divide the batch num_envs*rollout_len = {cfg.batch_size}")
+    if cfg.batch_size % cfg.critic_num_minibatch:
+        _fail("critic_num_minibatch", cfg.critic_num_minibatch,
+              f"must divide the batch num_envs*rollout_len = {cfg.batch_size}")
+    if not cfg.hidden or any(h < 1 for h in cfg.hidden):
+        _fail("hidden", list(cfg.hidden), "must be a non-empty list of positive layer widths")
+    if cfg.activation not in ACTIVATIONS:
+        _fail("activation", cfg.activation, f"valid: {', '.join(ACTIVATIONS)}")
+    if cfg.reward_reduce not in ("mean", "sum"):
+        _fail("reward_reduce", cfg.reward_reduce, "valid: mean, sum")
+    p = cfg.pem
+    if p.mode not in PEM_MODES:
+        _fail("pem.mode", p.mode, f"valid modes: {', '.join(PEM_MODES)}")
+    if p.roles not in PEM_ROLES:
+        _fail("pem.roles", p.roles, f"valid roles: {', '.join(PEM_ROLES)}")
+    if not (0 <= p.beta < 1):
+        _fail("pem.beta", p.beta, "must lie in [0, 1)")
+    if p.beta0 is not None and not (0 <= p.beta0 <= 1):
+        _fail("pem.beta0", p.beta0, "must lie in [0, 1] (or be omitted to use pem.beta)")
+    if not math.isfinite(p.coef):
+        _fail("pem.coef", p.coef, "must be a finite number")
+    return cfg
+
+
+def env_defaults(env: str) -> Dict[str, Any]:
+    """The per-environment config file (``configs/<env>.toml``), or {} when there is none."""
+    path = CONFIG_DIR / f"{env}.toml"
+    if not path.exists():
+        return {}
+    with open(path, "rb") as f:
+        data = tomllib.load(f)
+    base = data.pop("extends", None)
+    if base:
+        merged = env_defaults(base)
+        pem = {**merged.get("pem", {}), **data.pop("pem", {})}
+        merged.update(data)
+        if pem:
+            merged["pem"] = pem
+        return merged
+    return data
+
+
+def load_config(env: str = "spread", algo: str = "pem_happo", overrides: Optional[Mapping[str, Any]] = None,
+                check: bool = True) -> Config:
+    """Resolve a config: defaults < algorithm defaults < env file < overrides; then validate."""
+    cfg = Config()
+    cfg = _apply(cfg, {"env": env, "algo": algo})
+    if algo in ALGO_DEFAULTS:
+        cfg = _apply(cfg, ALGO_DEFAULTS[algo])
+    file_values = env_defaults(env)
+    algo_specific = file_values.pop("algo", {}) if isinstance(file_values.get("algo"), Mapping) else {}
+    cfg = _apply(cfg, file_values)
+    if algo in algo_specific:
+        cfg = _apply(cfg, algo_specific[algo])
+    if overrides:
+        cfg = _apply(cfg, overrides)
+    return validate(cfg) if check else cfg
+
+
+def config_from_dict(d: Mapping[str, Any]) -> Config:
+    """Rebuild a Config from ``Config.to_dict()`` output (e.g. a run's config.json)."""
+    return validate(_apply(Config(), dict(d)))
+
+
+def parse_override(text: str) -> Tuple[str, Any]:
+    """``key=value`` (``pem.beta=0.5``, ``hidden=64,64``) -> nested override dict entry."""
+    if "=" not in text:
+        raise ConfigError(f"config: override {text!r} must look like key=value (e.g. pem.beta=0.5)")
+    key, value = text.split("=", 1)
+    try:
+        parsed = json.loads(value)
+    except json.JSONDecodeError:
+        parsed = value
+    return key.strip(), parsed
+
+
+def nest(flat: Mapping[str, Any]) -> Dict[str, Any]:
+    out: Dict[str, Any] = {}
+    for key, value in flat.items():
+        parts = key.split(".")
+        d = out
+        for p in parts[:-1]:
+            d = d.setdefault(p, {})
+        d[parts[-1]] = value
+    return out

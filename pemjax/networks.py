@@ -1,0 +1,118 @@
+"""Actor and critic networks (flax.linen), shaped like HARL's MLP policies.
+
+MLP: input LayerNorm ("feature normalization"), then ``Dense -> activation -> LayerNorm`` per
+hidden layer, orthogonal init (gain sqrt(2) hidden, 0.01 policy head, 1 value head). The input
+LayerNorm is *masked*: statistics use only the agent's real observation entries, so zero padding
+of heterogeneous observations changes nothing.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence, Tuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pemjax import distributions as D
+
+_ACT = {"relu": nn.relu, "tanh": nn.tanh}
+
+
+class MaskedLayerNorm(nn.Module):
+    eps: float = 1e-5
+
+    @nn.compact
+    def __call__(self, x, mask):
+        m = mask.astype(x.dtype)
+        n = jnp.maximum(jnp.sum(m, axis=-1, keepdims=True), 1.0)
+        mu = jnp.sum(x * m, axis=-1, keepdims=True) / n
+        var = jnp.sum(m * (x - mu) ** 2, axis=-1, keepdims=True) / n
+        scale = self.param("scale", nn.initializers.ones, (x.shape[-1],))
+        bias = self.param("bias", nn.initializers.zeros, (x.shape[-1],))
+        return ((x - mu) * jax.lax.rsqrt(var + self.eps) * scale + bias) * m
+
+
+class MLP(nn.Module):
+    hidden: Sequence[int]
+    activation: str = "relu"
+    layer_norm: bool = True
+
+    @nn.compact
+    def __call__(self, x):
+        for h in self.hidden:
+            x = nn.Dense(h, kernel_init=nn.initializers.orthogonal(np.sqrt(2)),
+                         bias_init=nn.initializers.zeros)(x)
+            x = _ACT[self.activation](x)
+            if self.layer_norm:
+                x = nn.LayerNorm(epsilon=1e-5)(x)
+        return x
+
+
+class Actor(nn.Module):
+    action_dim: int
+    continuous: bool
+    hidden: Sequence[int] = (128, 128)
+    activation: str = "relu"
+    layer_norm: bool = True
+    std_x_coef: float = 1.0
+    std_y_coef: float = 0.5
+
+    @nn.compact
+    def __call__(self, obs, obs_mask):
+        x = MaskedLayerNorm()(obs, obs_mask) if self.layer_norm else obs * obs_mask
+        x = MLP(self.hidden, self.activation, self.layer_norm)(x)
+        out = nn.Dense(self.action_dim, kernel_init=nn.initializers.orthogonal(0.01),
+                       bias_init=nn.initializers.zeros)(x)
+        if self.continuous:
+            log_std = self.param("log_std", nn.initializers.constant(self.std_x_coef), (self.action_dim,))
+            std = jax.nn.sigmoid(log_std / self.std_x_coef) * self.std_y_coef
+            return out, jnp.broadcast_to(std, out.shape)
+        return out, jnp.ones_like(out)
+
+
+class Critic(nn.Module):
+    hidden: Sequence[int] = (128, 128)
+    activation: str = "relu"
+    layer_norm: bool = True
+
+    @nn.compact
+    def __call__(self, state):
+        x = nn.LayerNorm(epsilon=1e-5)(state) if self.layer_norm else state
+        x = MLP(self.hidden, self.activation, self.layer_norm)(x)
+        v = nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0), bias_init=nn.initializers.zeros)(x)
+        return v[..., 0]
+
+
+@dataclass(frozen=True)
+class Policy:
+    """Static description of one actor network plus its (masked) action distribution."""
+    module: Actor
+    continuous: bool
+
+    def init(self, key, obs_dim: int):
+        return self.module.init(key, jnp.zeros((obs_dim,)), jnp.ones((obs_dim,), bool))
+
+    def apply(self, params, obs, obs_mask) -> Tuple[jax.Array, jax.Array]:
+        return self.module.apply(params, obs, obs_mask)
+
+    def sample(self, key, out, std, amask):
+        if self.continuous:
+            return D.gaussian_sample(key, out, std, amask)
+        return D.categorical_sample(key, out, amask)
+
+    def mode(self, out, amask):
+        if self.continuous:
+            return jnp.where(amask, out, 0.0)
+        return D.categorical_mode(out, amask)
+
+    def log_prob(self, action, out, std, amask):
+        if self.continuous:
+            return D.gaussian_log_prob(action, out, std, amask)
+        return D.categorical_log_prob(action, out, amask)
+
+    def entropy(self, out, std, amask):
+        if self.continuous:
+            return D.gaussian_entropy(std, amask)
+        return D.categorical_entropy(out, amask)
