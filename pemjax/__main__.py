@@ -1,0 +1,5 @@
+import sys
+
+from pemjax.cli import main
+
+sys.exit(main())

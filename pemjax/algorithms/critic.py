@@ -1,0 +1,70 @@
+"""Centralized critic update: ``critic_epoch`` x ``critic_num_minibatch`` steps of HARL's value loss.
+
+Targets are normalised with the running value normaliser, which (as in HARL) is updated with each
+minibatch's returns just before that minibatch's loss."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from pemjax import valuenorm as VN
+from pemjax.algorithms.losses import critic_loss
+from pemjax.networks import Critic
+
+
+@dataclass(frozen=True)
+class CriticUpdate:
+    critic: Critic
+    tx: optax.GradientTransformation
+    epochs: int
+    num_minibatch: int
+    clip: float
+    value_clip: bool
+    use_huber: bool
+    huber_delta: float
+    value_norm: bool
+    value_loss_coef: float
+
+    @classmethod
+    def from_config(cls, cfg, critic, tx):
+        return cls(critic=critic, tx=tx, epochs=cfg.critic_epoch, num_minibatch=cfg.critic_num_minibatch,
+                   clip=cfg.clip, value_clip=cfg.value_clip, use_huber=cfg.use_huber, huber_delta=cfg.huber_delta,
+                   value_norm=cfg.value_norm, value_loss_coef=cfg.value_loss_coef)
+
+    def __call__(self, key, params, opt_state, vnorm, global_state, old_values, returns):
+        """``global_state [B, G]``, ``old_values [B]`` (normalised scale), ``returns [B]`` (raw)."""
+        size, m = returns.shape[0], self.num_minibatch
+        batch = {"gs": global_state, "v_old": old_values, "ret": returns}
+
+        def epoch(carry, k):
+            if m > 1:
+                perm = jax.random.permutation(k, size)
+                mbs = jax.tree_util.tree_map(lambda x: x[perm].reshape((m, size // m) + x.shape[1:]), batch)
+            else:
+                mbs = jax.tree_util.tree_map(lambda x: x[None], batch)
+
+            def minibatch(carry, mb):
+                params, opt_state, vnorm = carry
+                if self.value_norm:
+                    vnorm = VN.valuenorm_update(vnorm, mb["ret"])
+                target = VN.normalize(vnorm, mb["ret"], self.value_norm)
+
+                def loss(p):
+                    v = self.critic.apply(p, mb["gs"])
+                    return self.value_loss_coef * critic_loss(v, mb["v_old"], target, clip=self.clip,
+                                                              value_clip=self.value_clip, use_huber=self.use_huber,
+                                                              huber_delta=self.huber_delta)
+
+                l, g = jax.value_and_grad(loss)(params)
+                updates, opt_state = self.tx.update(g, opt_state, params)
+                params = optax.apply_updates(params, updates)
+                return (params, opt_state, vnorm), {"critic_loss": l, "critic_grad_norm": optax.global_norm(g)}
+
+            return jax.lax.scan(minibatch, carry, mbs)
+
+        (params, opt_state, vnorm), met = jax.lax.scan(
+            epoch, (params, opt_state, vnorm), jax.random.split(key, self.epochs))
+        return params, opt_state, vnorm, jax.tree_util.tree_map(jnp.mean, met)

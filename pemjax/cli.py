@@ -1,0 +1,87 @@
+"""Command line: ``python -m pemjax train --env spread --algo pem_happo --seeds 4 --steps 2e6``.
+
+Every bad input (unknown env/algo/PEM mode, impossible value, unknown key) is one line on stderr
+and exit status 2, before anything compiles or is written."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from pemjax.config import ALGOS, ConfigError, load_config, nest, parse_override
+
+
+def _steps(text: str) -> int:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--steps {text!r} is not a number (e.g. 2e6)")
+    if not v.is_integer():
+        raise argparse.ArgumentTypeError(f"--steps {text!r} must be a whole number of env steps")
+    return int(v)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse's default prints usage first)
+        print(f"pemjax: error: {message} (see `python -m pemjax {self.prog.split()[-1]} --help`)", file=sys.stderr)
+        sys.exit(2)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="pemjax", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    t = sub.add_parser("train", help="train seeds in one compiled call and write runs/<time>_<env>_<algo>/")
+    t.add_argument("--env", default="spread", help="environment name (envs.registered())")
+    t.add_argument("--algo", default="pem_happo", help=f"one of {', '.join(ALGOS)}")
+    t.add_argument("--seeds", type=int, default=None, help="number of seeds trained at once (vmapped); default 1")
+    t.add_argument("--seed", type=int, default=None, help="base random seed (default 0)")
+    t.add_argument("--steps", type=_steps, default=None,
+                   help="environment steps per seed (default from pemjax/configs/<env>.toml)")
+    t.add_argument("--discrete", action="store_true", help="discrete actions (env_kwargs.continuous=false)")
+    t.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any config key, e.g. --set pem.beta=0.5 --set hidden=64,64 "
+                        "--set env_kwargs.num_agents=4 (repeatable)")
+    t.add_argument("--out", default="runs", help="root directory of run outputs (default runs/)")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    t.add_argument("--no-plot", action="store_true", help="skip curve.png")
+    t.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    return p
+
+
+def _train(args) -> int:
+    flat = dict(parse_override(o) for o in args.overrides)
+    for key, value in (("seeds", args.seeds), ("seed", args.seed), ("total_steps", args.steps)):
+        if value is not None:
+            flat[key] = value
+    if args.discrete:
+        flat["env_kwargs.continuous"] = False
+    cfg = load_config(args.env, args.algo, nest(flat))
+    if args.print_config:
+        print(cfg.to_json())
+        return 0
+    from pemjax.runner import run_training
+    res = run_training(cfg, out_root=Path(args.out), progress=not args.no_progress, plot=not args.no_plot)
+    s = res["summary"]
+    line = (f"done: {s['env']}/{s['algo']} {s['seeds']} seeds x {s['total_steps']:,} steps | "
+            f"final eval team return {s['final_eval_return_mean']:.2f} ± {s['final_eval_return_ci95']:.2f} (95% CI)")
+    if "final_eval_normalized_return_mean" in s:
+        line += f" | normalized {s['final_eval_normalized_return_mean']:.3f}"
+    line += (f" | {s['steps_per_second']:,.0f} env-steps/s, compile {s['compile_time_s']:.1f}s, "
+             f"wall {s['wall_time_s']:.1f}s | {res['run_dir']}")
+    print(line)
+    return 0
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "train":
+            return _train(args)
+    except ConfigError as e:
+        print(f"pemjax: error: {e}", file=sys.stderr)
+        return 2
+    return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
