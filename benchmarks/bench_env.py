@@ -1,0 +1,245 @@
+"""Environment throughput: env steps per second with random actions.
+
+Ours: ``jit`` of a ``lax.scan`` over ``T`` steps of the ``vmap``-ed, auto-resetting env, random
+actions drawn inside the scan. Steps are *env* steps (``num_envs * T``; one env step moves every
+agent once). Compile time is reported separately from the steady state (median of ``--reps``
+timed calls after one warm-up call).
+
+Peers, measured in the same run on the same machine, for envs that have one:
+- JaxMARL's ``MPE_simple_spread_v3``, the same way (its ``step`` auto-resets too). Imported in
+  this interpreter if possible, else run in a subprocess by the interpreter named in
+  ``$PEMJAX_JAXMARL_PYTHON`` (a separate venv, because jaxmarl's dependencies would change the
+  project's venv); skipped with a note otherwise.
+- mpe2's ``simple_spread_v3`` ``parallel_env``: a plain Python loop, one env, a few episodes.
+
+    python benchmarks/bench_env.py [--envs spread,sar] [--sizes 1,64,1024,4096] [--steps 200] [--quick]
+
+Writes ``bench_results/bench_env.json``. This file imports only jax/numpy at module level so the
+JaxMARL interpreter can run its peer half (``--peer-jaxmarl``) without pemjax's dependencies.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional, Tuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_SIZES = (1, 64, 1024, 4096)
+#: our registry name -> names of the same task in the peer libraries
+PEERS = {"spread": {"jaxmarl": "MPE_simple_spread_v3", "mpe2": "simple_spread_v3"}}
+
+
+# ---- the measurement shared by ours and JaxMARL ---------------------------------------------------
+def measure_scan(init: Callable[[jax.Array], Any], step_random: Callable[[jax.Array, Any], Tuple[Any, jax.Array]],
+                 num_envs: int, steps: int, reps: int, seed: int = 0) -> Dict[str, float]:
+    """``init(key) -> state`` and ``step_random(key, state) -> (state, team_reward)`` for ONE env
+    (random actions and auto-reset inside). Times ``jit(scan(vmap(step_random)))``."""
+
+    def run(key, states):
+        def body(carry, k):
+            states, total = carry
+            states, reward = jax.vmap(step_random)(jax.random.split(k, num_envs), states)
+            return (states, total + jnp.sum(reward)), None
+
+        # summing rewards keeps the reward computation from being optimised away
+        (states, total), _ = jax.lax.scan(body, (states, jnp.zeros((), jnp.float32)), jax.random.split(key, steps))
+        return states, total
+
+    key = jax.random.PRNGKey(seed)
+    states = jax.block_until_ready(jax.jit(jax.vmap(init))(jax.random.split(key, num_envs)))
+    t0 = time.perf_counter()
+    compiled = jax.jit(run).lower(key, states).compile()
+    compile_s = time.perf_counter() - t0
+    states, total = jax.block_until_ready(compiled(jax.random.fold_in(key, 0), states))  # warm-up
+    times = []
+    for r in range(reps):
+        t0 = time.perf_counter()
+        states, total = jax.block_until_ready(compiled(jax.random.fold_in(key, r + 1), states))
+        times.append(time.perf_counter() - t0)
+    if not np.isfinite(float(total)):
+        raise RuntimeError("non-finite rewards during the benchmark rollout")
+    sec = statistics.median(times)
+    return {"compile_s": compile_s, "call_s": sec, "steps_per_s": num_envs * steps / sec}
+
+
+def ours(name: str, continuous: bool, num_envs: int, steps: int, reps: int) -> Dict[str, float]:
+    sys.path.insert(0, str(ROOT))
+    import envs
+    from envs.registry import valid_kwargs
+    from envs.wrappers import AutoResetWrapper
+
+    kwargs = {"continuous": continuous} if "continuous" in valid_kwargs(name) else {}
+    env = AutoResetWrapper(envs.make(name, **kwargs))
+
+    def step_random(key, state):
+        k_act, k_step = jax.random.split(key)
+        _, state, reward, *_ = env.step(k_step, state, env.sample_actions(k_act))
+        return state, jnp.sum(reward)
+
+    return measure_scan(lambda k: env.reset(k)[1], step_random, num_envs, steps, reps)
+
+
+def jaxmarl_inprocess(task: str, continuous: bool, num_envs: int, steps: int, reps: int) -> Dict[str, float]:
+    import jaxmarl
+
+    env = jaxmarl.make(task, action_type="Continuous" if continuous else "Discrete")
+    agents = list(env.agents)
+
+    def step_random(key, state):
+        k_act, k_step = jax.random.split(key)
+        k_agents = jax.random.split(k_act, len(agents))
+        actions = {a: env.action_space(a).sample(k) for a, k in zip(agents, k_agents)}
+        _, state, reward, _, _ = env.step(k_step, state, actions)
+        return state, sum(reward[a] for a in agents)
+
+    return measure_scan(lambda k: env.reset(k)[1], step_random, num_envs, steps, reps)
+
+
+def jaxmarl_peer(task: str, continuous: bool, sizes: List[int], steps: int, reps: int) -> Tuple[Optional[dict], str]:
+    """``({num_envs: result}, note)``; results None when JaxMARL is unavailable."""
+    try:
+        import jaxmarl  # noqa: F401
+        return {n: jaxmarl_inprocess(task, continuous, n, steps, reps) for n in sizes}, "jaxmarl (this interpreter)"
+    except ImportError:
+        pass
+    python = os.environ.get("PEMJAX_JAXMARL_PYTHON")
+    if not python:
+        return None, ("jaxmarl not importable and PEMJAX_JAXMARL_PYTHON unset: JaxMARL skipped "
+                      "(install it in a separate venv and point the variable at its python)")
+    cmd = [python, str(Path(__file__).resolve()), "--peer-jaxmarl", task, "--sizes", ",".join(map(str, sizes)),
+           "--steps", str(steps), "--reps", str(reps)] + (["--actions", "continuous"] if continuous else [])
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["(no output)"]
+        return None, f"JaxMARL subprocess failed ({python}): {tail[0]}"
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    return {int(k): v for k, v in result["results"].items()}, f"jaxmarl {result['version']} via {python}"
+
+
+def mpe2_peer(task: str, continuous: bool, episodes: int, seed: int = 0) -> Tuple[Optional[dict], str]:
+    try:
+        import importlib
+        module = importlib.import_module(f"mpe2.{task}")
+    except ImportError as e:
+        return None, f"mpe2 unavailable ({e}): skipped"
+    env = module.parallel_env(continuous_actions=continuous)
+    rng = np.random.default_rng(seed)
+    steps = 0
+    t0 = time.perf_counter()
+    for ep in range(episodes):
+        env.reset(seed=seed + ep)
+        while env.agents:
+            if continuous:
+                actions = {a: rng.uniform(0, 1, env.action_space(a).shape).astype(np.float32) for a in env.agents}
+            else:
+                actions = {a: int(rng.integers(env.action_space(a).n)) for a in env.agents}
+            env.step(actions)
+            steps += 1
+    sec = time.perf_counter() - t0
+    env.close()
+    return {"steps": steps, "seconds": sec, "steps_per_s": steps / sec}, f"mpe2 {task}, {episodes} episodes, 1 env"
+
+
+# ---- reporting -------------------------------------------------------------------------------------
+def _fmt(x: Optional[float]) -> str:
+    if x is None:
+        return "—"
+    return f"{x:,.0f}" if x >= 100 else f"{x:.2f}"
+
+
+def machine() -> Dict[str, Any]:
+    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count(), "python": platform.python_version(), "jax": jax.__version__,
+            "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()]}
+
+
+def main(argv: Optional[List[str]] = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--envs", default="spread", help="comma-separated registry names, e.g. spread,sar")
+    p.add_argument("--sizes", default=None, help="comma-separated numbers of vmapped envs (default 1,64,1024,4096)")
+    p.add_argument("--steps", type=int, default=None, help="scan length T per call (default 200, quick 50)")
+    p.add_argument("--reps", type=int, default=None, help="timed calls per size (default 5, quick 2)")
+    p.add_argument("--actions", choices=("discrete", "continuous"), default="discrete",
+                   help="action space for envs that have both (peers default to discrete too)")
+    p.add_argument("--mpe2-episodes", type=int, default=None, help="mpe2 episodes (default 40, quick 4)")
+    p.add_argument("--quick", action="store_true", help="sizes 1,64, T=50: a smoke run in seconds")
+    p.add_argument("--no-peers", action="store_true", help="measure only our envs")
+    p.add_argument("--out", default=str(ROOT / "bench_results" / "bench_env.json"))
+    p.add_argument("--peer-jaxmarl", metavar="TASK", help=argparse.SUPPRESS)  # subprocess half
+    args = p.parse_args(argv)
+
+    sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else ([1, 64] if args.quick else list(DEFAULT_SIZES))
+    steps = args.steps or (50 if args.quick else 200)
+    reps = args.reps or (2 if args.quick else 5)
+    episodes = args.mpe2_episodes or (4 if args.quick else 40)
+    continuous = args.actions == "continuous"
+    if any(n < 1 for n in sizes) or steps < 1 or reps < 1:
+        p.error("--sizes, --steps and --reps must be positive")
+
+    if args.peer_jaxmarl:  # runs under the JaxMARL interpreter; prints one JSON line
+        import importlib.metadata
+        res = {n: jaxmarl_inprocess(args.peer_jaxmarl, continuous, n, steps, reps) for n in sizes}
+        print(json.dumps({"version": importlib.metadata.version("jaxmarl"), "results": res}))
+        return res
+
+    report: Dict[str, Any] = {"machine": machine(), "steps_per_call": steps, "reps": reps, "actions": args.actions,
+                              "envs": {}}
+    for name in [e.strip() for e in args.envs.split(",") if e.strip()]:
+        entry: Dict[str, Any] = {"ours": {}, "notes": []}
+        for n in sizes:
+            entry["ours"][n] = ours(name, continuous, n, steps, reps)
+        peers = {} if args.no_peers else PEERS.get(name, {})
+        jm = mp = None
+        if "jaxmarl" in peers:
+            jm, note = jaxmarl_peer(peers["jaxmarl"], continuous, sizes, steps, reps)
+            entry["jaxmarl"] = jm
+            entry["notes"].append(note)
+        if "mpe2" in peers:
+            mp, note = mpe2_peer(peers["mpe2"], continuous, episodes)
+            entry["mpe2"] = mp
+            entry["notes"].append(note)
+        if not peers:
+            entry["notes"].append("no peer implementation to compare with" if not args.no_peers else "peers off")
+        rows = []
+        for n in sizes:
+            o = entry["ours"][n]["steps_per_s"]
+            j = jm[n]["steps_per_s"] if jm else None
+            m = mp["steps_per_s"] if mp else None
+            rows.append({"num_envs": n, "ours": o, "ours_compile_s": entry["ours"][n]["compile_s"], "jaxmarl": j,
+                         "jaxmarl_compile_s": jm[n]["compile_s"] if jm else None, "mpe2": m,
+                         "ours_over_jaxmarl": o / j if j else None, "ours_over_mpe2": o / m if m else None})
+        entry["table"] = rows
+        report["envs"][name] = entry
+
+        print(f"\n{name} ({args.actions} actions), env steps/s, T={steps} steps per call, median of {reps}")
+        header = f"{'envs':>6} {'ours':>12} {'compile s':>9} {'jaxmarl':>12} {'compile s':>9} {'mpe2':>9} " \
+                 f"{'x jaxmarl':>9} {'x mpe2':>9}"
+        print(header)
+        print("-" * len(header))
+        for r in rows:
+            print(f"{r['num_envs']:>6} {_fmt(r['ours']):>12} {r['ours_compile_s']:>9.2f} {_fmt(r['jaxmarl']):>12} "
+                  f"{_fmt(r['jaxmarl_compile_s']):>9} {_fmt(r['mpe2']):>9} {_fmt(r['ours_over_jaxmarl']):>9} "
+                  f"{_fmt(r['ours_over_mpe2']):>9}")
+        for note in entry["notes"]:
+            print(f"  note: {note}")
+
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2, default=float))
+    print(f"\nwrote {out}")
+    return report
+
+
+if __name__ == "__main__":
+    main()
