@@ -82,7 +82,7 @@ class ActorUpdate:
         updates, opt_state = self.tx.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
         metrics = {"actor_objective": l_clip, "entropy": jnp.mean(h), "pem_term": term,
-                   "actor_grad_norm": optax.global_norm(grads), **aux}
+                   "actor_grad_norm": optax.tree_utils.tree_l2_norm(grads), **aux}
         return params, opt_state, pem_state, metrics
 
     def _epochs(self, key, params, opt_state, pem_state, batch: Dict[str, jax.Array], make_objective):

@@ -61,7 +61,7 @@ class CriticUpdate:
                 l, g = jax.value_and_grad(loss)(params)
                 updates, opt_state = self.tx.update(g, opt_state, params)
                 params = optax.apply_updates(params, updates)
-                return (params, opt_state, vnorm), {"critic_loss": l, "critic_grad_norm": optax.global_norm(g)}
+                return (params, opt_state, vnorm), {"critic_loss": l, "critic_grad_norm": optax.tree_utils.tree_l2_norm(g)}
 
             return jax.lax.scan(minibatch, carry, mbs)
 

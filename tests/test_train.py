@@ -1,0 +1,155 @@
+"""End-to-end trainer checks on tiny configs (few compiles): all algorithms run, determinism,
+seed independence, metrics shapes, CLI outputs and bad-input handling, multi-device sharding."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from pemjax.cli import main as cli_main
+from pemjax.config import ConfigError, load_config
+from pemjax.train import make_train
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = {"total_steps": 120, "num_envs": 4, "rollout_len": 10, "eval_every": 2, "eval_episodes": 2,
+        "hidden": [16], "ppo_epoch": 2, "num_minibatch": 2, "critic_epoch": 1}
+
+
+def _run(algo, seeds=2, **over):
+    cfg = load_config("spread", algo, {**TINY, **over})
+    train = jax.jit(jax.vmap(make_train(cfg)))
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    return cfg, train, keys
+
+
+@pytest.mark.parametrize("algo,extra", [
+    ("pem_happo", {}),
+    ("pem_mappo", {"pem": {"mode": "gradient"}, "env_kwargs": {"continuous": False}}),
+    ("haa2c", {"env_kwargs": {"continuous": False}, "eval_every": 4}),
+])
+def test_train_runs_deterministic_and_seeds_differ(algo, extra):
+    cfg, train, keys = _run(algo, **extra)
+    out = train(keys)
+    met, ev = out["metrics"], out["eval"]
+    n_it = cfg.num_iterations
+    assert n_it == 3
+    assert met["iteration"].shape == (2, n_it)
+    np.testing.assert_array_equal(np.asarray(met["iteration"][0]), np.arange(1, n_it + 1))
+    # evaluation after every eval_every iterations and always at the end
+    expected_evals = [i for i in range(1, n_it + 1) if i % min(cfg.eval_every, n_it) == 0]
+    if n_it % min(cfg.eval_every, n_it):
+        expected_evals.append(n_it)
+    np.testing.assert_array_equal(np.asarray(ev["eval_iteration"][0]), expected_evals)
+    for k in ("critic_loss", "actor_objective", "entropy"):
+        assert np.all(np.isfinite(np.asarray(met[k]))), k
+    assert np.all(np.isfinite(np.asarray(ev["eval_return"])))
+    # every env has finished a 25-step spread episode within 3 x 10 steps: completed episodes are counted
+    assert int(np.sum(np.asarray(met["episodes"]))) > 0
+    # same keys -> bitwise identical; different seeds -> different runs
+    out2 = train(keys)
+    for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(out2)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not np.allclose(np.asarray(met["critic_loss"][0]), np.asarray(met["critic_loss"][1]))
+
+
+def test_pem_clock_in_training_loop():
+    cfg, train, keys = _run("pem_happo", seeds=1)
+    out = train(keys)
+    steps_per_iter = cfg.ppo_epoch * cfg.num_minibatch
+    np.testing.assert_array_equal(np.asarray(out["state"].pem.t[0]), [steps_per_iter * cfg.num_iterations] * 3)
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["--env", "nope"], "valid environments"),
+    (["--algo", "ppo"], "valid algorithms"),
+    (["--set", "pem.mode=loud"], "valid modes"),
+    (["--set", "pem.beta=1.0"], "[0, 1)"),
+    (["--set", "pem.beta=-0.1"], "[0, 1)"),
+    (["--steps", "0"], "positive"),
+    (["--steps", "-5"], "positive"),
+    (["--set", "actor_lr=0"], "> 0"),
+    (["--set", "critic_lr=-1"], "> 0"),
+    (["--set", "num_minibatch=7"], "must divide"),
+    (["--seeds", "0"], "positive"),
+    (["--set", "learning_rate=1"], "unknown key"),
+    (["--set", "pem.flavour=1"], "unknown key"),
+    (["--set", "env_kwargs.colour=1"], "valid keywords"),
+    (["--set", "ppo_epoch=two"], "integer"),
+    (["--set", "pem.roles=both"], "valid roles"),
+    (["--steps", "1e9.5"], "number"),
+])
+def test_cli_bad_input_one_line_exit_2_nothing_written(tmp_path, capsys, argv, needle):
+    out = tmp_path / "runs"
+    with pytest.raises(SystemExit) as e:
+        sys.exit(cli_main(["train", *argv, "--out", str(out)]))
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err, err
+    assert not out.exists()
+
+
+def test_config_errors_are_config_errors():
+    with pytest.raises(ConfigError):
+        load_config("spread", "happo", {"clip": 1.5})
+    cfg = load_config("reference", "mappo")
+    assert cfg.num_envs == 20 and cfg.rollout_len == 200 and cfg.ppo_epoch == 5 and cfg.hidden == (128, 128)
+    assert load_config("spread", "pem_happo").pem.mode == "scalar"
+    assert load_config("spread", "happo").pem.mode == "off"
+
+
+def test_cli_writes_run_directory(tmp_path, capsys):
+    over = [f"--set={k}={json.dumps(v)}" for k, v in TINY.items() if k != "total_steps"]
+    rc = cli_main(["train", "--env", "spread", "--algo", "pem_happo", "--seeds", "2", "--steps", "120",
+                   "--out", str(tmp_path), "--no-progress", *over])
+    assert rc == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert last.startswith("done: spread/pem_happo 2 seeds") and "final eval team return" in last
+    (run,) = list(tmp_path.iterdir())
+    assert run.name.endswith("_spread_pem_happo")
+    for f in ("config.json", "metrics.jsonl", "summary.json", "params.msgpack", "curve.png"):
+        assert (run / f).stat().st_size > 0, f
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["algo"] == "pem_happo" and cfg["pem"]["mode"] == "scalar" and cfg["total_steps"] == 120
+    rows = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+    assert sorted((r["iteration"], r["seed"]) for r in rows) == [(i, s) for i in (1, 2, 3) for s in (0, 1)]
+    assert all("eval_return" in r for r in rows if r["iteration"] in (2, 3))
+    s = json.loads((run / "summary.json").read_text())
+    for k in ("env", "algo", "seeds", "total_steps", "final_eval_return_mean", "final_eval_return_std",
+              "wall_time_s", "steps_per_second"):
+        assert k in s, k
+    assert s["seeds"] == 2 and s["total_steps"] == 120
+    finals = [r["eval_return"] for r in rows if r["iteration"] == 3]
+    assert s["final_eval_return_mean"] == pytest.approx(np.mean(finals), rel=1e-5)
+
+
+_SHARD_SCRIPT = r"""
+import json, sys, jax, numpy as np
+from pemjax.config import load_config
+from pemjax.runner import seed_keys
+from pemjax.train import make_train
+cfg = load_config("spread", "happo", json.loads(sys.argv[1]))
+keys = seed_keys(cfg)
+out = jax.jit(jax.vmap(make_train(cfg)))(keys)
+print(json.dumps({"devices": jax.device_count(), "sharded": len(keys.sharding.device_set),
+                  "ret": np.asarray(out["eval"]["eval_return"]).tolist(),
+                  "loss": np.asarray(out["metrics"]["critic_loss"]).tolist()}))
+"""
+
+
+def test_seed_axis_sharded_across_devices_matches_single_device():
+    over = json.dumps({**TINY, "seeds": 2, "total_steps": 40})
+    res = {}
+    for n in (1, 2):
+        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n}", "JAX_PLATFORMS": "cpu"}
+        p = subprocess.run([sys.executable, "-c", _SHARD_SCRIPT, over], capture_output=True, text=True, env=env,
+                           cwd=ROOT, timeout=600)
+        assert p.returncode == 0, p.stderr[-2000:]
+        res[n] = json.loads(p.stdout.strip().splitlines()[-1])
+    assert res[2]["devices"] == 2 and res[2]["sharded"] == 2
+    np.testing.assert_allclose(res[1]["ret"], res[2]["ret"], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(res[1]["loss"], res[2]["loss"], rtol=1e-4, atol=1e-6)
