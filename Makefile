@@ -36,15 +36,20 @@ test-slow: $(STAMP)
 train: $(STAMP)
 	$(PY) -m pemjax train --env $(ENV) --algo $(ALGO) --seeds $(SEEDS) $(if $(STEPS),--steps $(STEPS),) $(TRAIN_ARGS)
 
-$(VENV)/.installed-bench: $(STAMP)
-	-$(PY) -m pip install -q -e '.[dev,bench]' || echo "bench extra (jaxmarl) unavailable; peers it needs will be skipped"
+# JaxMARL (the peer in the benchmarks) lives in its own venv: it pins other gymnasium versions.
+PEERS := .venv-peers
+$(PEERS)/.installed:
+	@test -x $(PEERS)/bin/python || $(PYTHON) -m venv $(PEERS)
+	-$(PEERS)/bin/pip install -q jaxmarl || echo "jaxmarl could not be installed; its column will be skipped"
 	@touch $@
 
-bench-env: $(VENV)/.installed-bench
-	$(PY) benchmarks/bench_env.py
+PEER_ENV = PEMJAX_JAXMARL_PYTHON=$(abspath $(PEERS))/bin/python
 
-bench-train: $(VENV)/.installed-bench
-	$(PY) benchmarks/bench_train.py
+bench-env: $(STAMP) $(PEERS)/.installed
+	$(PEER_ENV) $(PY) benchmarks/bench_env.py $(BENCH_ARGS)
+
+bench-train: $(STAMP) $(PEERS)/.installed
+	$(PEER_ENV) $(PY) benchmarks/bench_train.py $(BENCH_ARGS)
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) $(PEERS) build *.egg-info

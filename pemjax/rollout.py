@@ -55,7 +55,11 @@ class ActorSet:
         """``x [B, N, input_dim]`` -> distribution parameters ``(out, std)`` each ``[B, N, action_dim]``."""
         mask = jnp.asarray(self.input_mask)
         if self.shared:
-            return jax.vmap(self.policy.apply, in_axes=(None, 1, 0), out_axes=1)(params, x, mask)
+            # one big matmul over (samples x agents) rows rather than a vmap over agents
+            lead = x.shape[:-1]
+            flat = x.reshape((-1, x.shape[-1]))
+            out, std = self.policy.apply(params, flat, jnp.broadcast_to(mask, x.shape).reshape(flat.shape))
+            return out.reshape(lead + out.shape[-1:]), std.reshape(lead + std.shape[-1:])
         return jax.vmap(self.policy.apply, in_axes=(0, 1, 0), out_axes=1)(params, x, mask)
 
     def act(self, key, params, obs, deterministic: bool = False):

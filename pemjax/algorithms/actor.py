@@ -168,12 +168,12 @@ class ActorUpdate:
         (the objective adds their mean, Alg. 1's E_i[m_t^i]); gradient mode filters the gradient of
         the agents' mean entropy with one state."""
         actors, policy = self.actors, self.actors.policy
-        in_mask, a_mask = jnp.asarray(actors.input_mask), jnp.asarray(actors.action_mask)
+        a_mask = jnp.asarray(actors.action_mask)
         x = actors.actor_input(obs)
 
         def make_objective(mb):
             def objective(p):
-                out, std = jax.vmap(policy.apply, in_axes=(None, 1, 0), out_axes=1)(p, mb["x"], in_mask)
+                out, std = actors.apply_all(p, mb["x"])
                 logp = policy.log_prob(mb["a"], out, std, a_mask)          # [b, N]
                 h = jnp.mean(policy.entropy(out, std, a_mask), axis=0)       # [N]
                 l_clip = self.objective(logp, mb["old_logp"], mb["adv"][:, None], 1.0, self.clip)
