@@ -45,7 +45,45 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.add_argument("--no-plot", action="store_true", help="skip curve.png")
     t.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    r = sub.add_parser("render", help="render an episode of a trained policy (a run directory) to GIF/PNG")
+    r.add_argument("run_dir", help="a runs/<time>_<env>_<algo>/ directory written by `train`")
+    r.add_argument("--seed-index", type=int, default=0, help="which of the run's seeds (default 0)")
+    r.add_argument("--episode-seed", type=int, default=0, help="random seed of the rendered episode")
+    r.add_argument("--out", default=None, help="output .gif or .png (default RUN_DIR/episode.gif)")
     return p
+
+
+def _render(args) -> int:
+    import json
+
+    import flax.serialization
+    import jax
+
+    from envs.render import render_episode, rollout_states
+    from pemjax.config import config_from_dict
+    from pemjax.train import Trainer
+
+    run = Path(args.run_dir)
+    try:
+        cfg = config_from_dict(json.loads((run / "config.json").read_text()))
+        raw = flax.serialization.msgpack_restore((run / "params.msgpack").read_bytes())
+    except FileNotFoundError as e:
+        raise ConfigError(f"render: {e.filename} is missing; pass a run directory written by `pemjax train`")
+    except (ValueError, KeyError, TypeError) as e:
+        raise ConfigError(f"render: {run} holds an unreadable config.json or params.msgpack ({e}); re-run training")
+    if not 0 <= args.seed_index < cfg.seeds:
+        raise ConfigError(f"render: --seed-index {args.seed_index} is out of range; the run has {cfg.seeds} seeds")
+    tr = Trainer(cfg)
+    params = jax.tree_util.tree_map(lambda x: x[args.seed_index], raw["actor"])
+
+    def policy(key, obs):
+        return tr.actors.act(None, params, obs[None], deterministic=True)[0][0]
+
+    states = rollout_states(tr.env, jax.random.PRNGKey(args.episode_seed), policy)
+    out = Path(args.out) if args.out else run / "episode.gif"
+    render_episode(tr.env.unwrapped, states, out, title=f"{cfg.env} / {cfg.algo}")
+    print(f"wrote {out}")
+    return 0
 
 
 def _train(args) -> int:
@@ -77,6 +115,8 @@ def main(argv=None) -> int:
     try:
         if args.command == "train":
             return _train(args)
+        if args.command == "render":
+            return _render(args)
     except ConfigError as e:
         print(f"pemjax: error: {e}", file=sys.stderr)
         return 2
