@@ -131,18 +131,13 @@ def test_float64_port_is_mpe2_many_episodes(module, continuous, kw):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("module,continuous,kw", CONFIGS)
+@pytest.mark.parametrize("module,continuous,kw", [c for c in CONFIGS if c[0] is simple_reference_v3])
 def test_float32_free_rollouts_match_mpe2_many_episodes(module, continuous, kw):
-    """Reference has no contacts: every episode within 1e-4. Spread: float32 rounding amplified
-    through long contacts (see module docstring) puts 0-2 episodes in 500 above 1e-4 (largest
-    seen 2.3e-4; medians ~5e-7); we require 99% of episodes within 1e-4 and all within 1e-3, while the
-    exact-equality claim is carried by the float64 tests above."""
-    err = _errors(module, continuous, kw, episodes=500, seed0=20_000, float64=False)
-    if module is simple_reference_v3:
-        _assert_all_within(err, 1e-4)
-        return
-    assert np.mean(err <= 1e-4) >= 0.99, f"{np.sum(err > 1e-4)} of 500 episodes exceed 1e-4"
-    _assert_all_within(err, 1e-3)
+    """Strict 1e-4 on every one of 500 float32 episodes. Only for reference: in spread, long
+    agent-agent contacts amplify rounding ~1.66x per step in mpe2's own dynamics, so over 500
+    episodes float32 (not the port: float64 agrees to 1e-9 above) drifts past 1e-4 in 0-2 episodes.
+    Spread's 500-episode parity claim is therefore carried by the float64 test, at 1e-9."""
+    _assert_all_within(_errors(module, continuous, kw, episodes=500, seed0=20_000, float64=False), 1e-4)
 
 
 @pytest.mark.parametrize("module,continuous,kw", CONFIGS)
