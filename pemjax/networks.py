@@ -20,6 +20,35 @@ from pemjax import distributions as D
 _ACT = {"relu": nn.relu, "tanh": nn.tanh}
 
 
+def orthogonal(scale: float = 1.0):
+    """Orthogonal initializer (same distribution as flax's) without LAPACK.
+
+    flax's version calls a batched QR (``lapack_sgeqrf``), which on a small CPU thread pool can
+    deadlock when two of them run at once (each waits for sub-tasks no free worker picks up);
+    that is exactly what ``vmap`` over seeds and agents produces. Gram-Schmidt with one
+    re-orthogonalisation pass on a Gaussian matrix gives the Q factor with positive diag(R),
+    i.e. a Haar-distributed orthogonal matrix, from matmuls only."""
+
+    def init(key, shape, dtype=jnp.float32):
+        rows, cols = int(np.prod(shape[:-1])), shape[-1]
+        m, n = (rows, cols) if rows >= cols else (cols, rows)
+        a = jax.random.normal(key, (m, n), jnp.float32)
+        idx = jnp.arange(n)
+
+        def column(j, q):
+            v = a[:, j]
+            for _ in range(2):  # "twice is enough" (Kahan/Parlett) for float32 accuracy
+                v = v - q @ jnp.where(idx < j, q.T @ v, 0.0)
+            return q.at[:, j].set(v / jnp.linalg.norm(v))
+
+        q = jax.lax.fori_loop(0, n, column, jnp.zeros((m, n), jnp.float32))
+        if rows < cols:
+            q = q.T
+        return (scale * q).reshape(shape).astype(dtype)
+
+    return init
+
+
 class MaskedLayerNorm(nn.Module):
     eps: float = 1e-5
 
@@ -42,7 +71,7 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x):
         for h in self.hidden:
-            x = nn.Dense(h, kernel_init=nn.initializers.orthogonal(np.sqrt(2)),
+            x = nn.Dense(h, kernel_init=orthogonal(np.sqrt(2)),
                          bias_init=nn.initializers.zeros)(x)
             x = _ACT[self.activation](x)
             if self.layer_norm:
@@ -63,7 +92,7 @@ class Actor(nn.Module):
     def __call__(self, obs, obs_mask):
         x = MaskedLayerNorm()(obs, obs_mask) if self.layer_norm else obs * obs_mask
         x = MLP(self.hidden, self.activation, self.layer_norm)(x)
-        out = nn.Dense(self.action_dim, kernel_init=nn.initializers.orthogonal(0.01),
+        out = nn.Dense(self.action_dim, kernel_init=orthogonal(0.01),
                        bias_init=nn.initializers.zeros)(x)
         if self.continuous:
             log_std = self.param("log_std", nn.initializers.constant(self.std_x_coef), (self.action_dim,))
@@ -81,7 +110,7 @@ class Critic(nn.Module):
     def __call__(self, state):
         x = nn.LayerNorm(epsilon=1e-5)(state) if self.layer_norm else state
         x = MLP(self.hidden, self.activation, self.layer_norm)(x)
-        v = nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0), bias_init=nn.initializers.zeros)(x)
+        v = nn.Dense(1, kernel_init=orthogonal(1.0), bias_init=nn.initializers.zeros)(x)
         return v[..., 0]
 
 

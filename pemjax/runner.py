@@ -155,6 +155,9 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
     """Train ``cfg.seeds`` seeds in one compiled call; write the run directory (if ``out_root``)."""
     from pemjax.train import make_train
 
+    # Host callbacks from inside a long CPU computation can hang with the CPU client's async
+    # dispatch (jax-ml/jax#25861); one big compiled call gains nothing from it, so turn it off.
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
     sink = MetricsSink(None, cfg, eval_iterations(cfg), progress=False)
     train = make_train(cfg, callback=sink)   # builds the env and networks: fails before any file exists
     run_dir = new_run_dir(out_root, cfg) if out_root is not None else None

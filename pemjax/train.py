@@ -152,7 +152,10 @@ def make_train(cfg: Config, callback: Optional[Callable[[str, Any, Dict[str, Any
 
     ``metrics``: per-iteration arrays ``[num_iterations]``; ``eval``: arrays ``[num_evals]`` with
     ``eval_iteration``. ``callback(kind, seed_index, metrics)`` (kind "iter" or "eval") is invoked
-    host-side through ``jax.debug.callback`` if given; it must not affect results."""
+    host-side through ``jax.debug.callback`` if given; it must not affect results. On CPU, set
+    ``jax.config.update("jax_cpu_enable_async_dispatch", False)`` when using a callback (as
+    ``pemjax.runner`` does): callbacks from a long-running CPU computation can otherwise hang
+    (jax-ml/jax#25861)."""
     tr = Trainer(cfg)
     cfg = tr.cfg
     n_iter = cfg.num_iterations

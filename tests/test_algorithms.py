@@ -167,3 +167,24 @@ def test_pem_clock_counts_each_agents_gradient_steps():
         assert np.all(np.isfinite(np.asarray(state.h_prev)))
     # scalar-mode term after warm start is the filtered increment: small compared to the bonus
     assert np.isfinite(float(met["pem_term"]))
+
+
+def test_orthogonal_init_is_sign_corrected_qr_without_lapack():
+    from pemjax.networks import orthogonal
+    for shape in [(18, 128), (128, 128), (128, 5)]:
+        key = jax.random.PRNGKey(shape[0] + shape[1])
+        w = np.asarray(orthogonal(2.0)(key, shape))
+        rows, cols = shape
+        m, n = (rows, cols) if rows >= cols else (cols, rows)
+        a = np.asarray(jax.random.normal(key, (m, n)), np.float64)
+        q, r = np.linalg.qr(a)
+        q = q * np.sign(np.diag(r))
+        ref = 2.0 * (q if rows >= cols else q.T)
+        np.testing.assert_allclose(w, ref, atol=2e-5)
+    # the whole training program must not call LAPACK: batched QR custom calls can deadlock a
+    # 2-thread CPU pool when two run at once
+    from pemjax.train import make_train
+    cfg = load_config("spread", "happo", {"total_steps": 40, "num_envs": 2, "rollout_len": 20, "hidden": [8],
+                                          "eval_every": 1, "eval_episodes": 1})
+    hlo = jax.jit(jax.vmap(make_train(cfg))).lower(jax.random.split(jax.random.PRNGKey(0), 2)).as_text()
+    assert "lapack" not in hlo.lower()

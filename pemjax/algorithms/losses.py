@@ -35,3 +35,9 @@ def critic_loss(values, old_values, targets, *, clip, value_clip=True, use_huber
 
 
 OBJECTIVES = {"happo": happo_actor_objective, "haa2c": haa2c_actor_objective, "mappo": happo_actor_objective}
+
+
+def global_norm(tree):
+    """L2 norm over all leaves (for logging; optax renames its helper between versions)."""
+    import jax
+    return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree_util.tree_leaves(tree)))
