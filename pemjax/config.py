@@ -196,6 +196,8 @@ def _apply(base, overrides: Mapping[str, Any], prefix: str = ""):
         elif key == "hidden":
             if isinstance(value, str):
                 value = [v for v in value.replace(",", " ").split() if v]
+            elif isinstance(value, int) and not isinstance(value, bool):
+                value = [value]
             try:
                 changes[key] = tuple(_coerce(full, v, int) for v in value)
             except TypeError:
@@ -217,6 +219,10 @@ def validate(cfg: Config) -> Config:
     for k in cfg.env_kwargs:
         if k not in allowed_kw:
             _fail(f"env_kwargs.{k}", cfg.env_kwargs[k], f"valid keywords for {cfg.env}: {', '.join(allowed_kw)}")
+    try:  # the environment checks its own keyword values (cheap: nothing is traced)
+        envs.make(cfg.env, **dict(cfg.env_kwargs))
+    except (ValueError, TypeError) as e:
+        raise ConfigError(f"config: env_kwargs={dict(cfg.env_kwargs)!r} rejected by {cfg.env!r}: {e}") from None
     if cfg.algo not in ALGOS:
         _fail("algo", cfg.algo, f"valid algorithms: {', '.join(ALGOS)}")
     for key in ("seeds", "total_steps", "num_envs", "rollout_len", "ppo_epoch", "num_minibatch",

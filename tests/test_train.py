@@ -82,6 +82,9 @@ def test_pem_clock_in_training_loop():
     (["--set", "ppo_epoch=two"], "integer"),
     (["--set", "pem.roles=both"], "valid roles"),
     (["--steps", "1e9.5"], "number"),
+    (["--set", "env_kwargs.num_agents=1"], "num_agents"),
+    (["--set", "hidden=0"], "hidden"),
+    (["--set", "gamma=1.5"], "[0, 1]"),
 ])
 def test_cli_bad_input_one_line_exit_2_nothing_written(tmp_path, capsys, argv, needle):
     out = tmp_path / "runs"
