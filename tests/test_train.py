@@ -55,13 +55,9 @@ def test_train_runs_deterministic_and_seeds_differ(algo, extra):
     for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(out2)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert not np.allclose(np.asarray(met["critic_loss"][0]), np.asarray(met["critic_loss"][1]))
-
-
-def test_pem_clock_in_training_loop():
-    cfg, train, keys = _run("pem_happo", seeds=1)
-    out = train(keys)
-    steps_per_iter = cfg.ppo_epoch * cfg.num_minibatch
-    np.testing.assert_array_equal(np.asarray(out["state"].pem.t[0]), [steps_per_iter * cfg.num_iterations] * 3)
+    if algo == "pem_happo":  # each agent's PEM clock counts its own gradient steps over the run
+        steps = cfg.ppo_epoch * cfg.num_minibatch * n_it
+        np.testing.assert_array_equal(np.asarray(out["state"].pem.t), [[steps] * 3] * 2)
 
 
 @pytest.mark.parametrize("argv,needle", [
