@@ -1,0 +1,525 @@
+"""Training throughput and time-to-target on spread, under two named configurations.
+
+Throughput: ``jax.jit(jax.vmap(train))`` for 1, 8 and 32 seeds. Compile time is
+``lower().compile()``; the steady state is timed over repeated calls of the compiled function
+(after one untimed warm-up call) until at least ``--min-seconds`` have been timed. Each call is a
+whole run of ``K`` training iterations (K <= 10, picked so one call takes about ``--min-seconds``)
+ending with one deterministic evaluation of ``eval_episodes`` episodes -- the same evaluation
+share as a real run with ``eval_every = 10`` or more. Env steps = K x num_envs x rollout_len x seeds
+per call; one env step moves every agent once.
+
+Time to target: one run per algorithm (config ``jaxmarl-ippo-ff``, 1 seed, capped at ``--ttt-cap``
+steps) whose host callback records the wall-clock time of each evaluation; afterwards we find the
+first evaluation whose team return (mean over seeds) is >= ``--target`` and report the wall time
+to it with and without compilation.
+
+Peers are NOT run here: JaxMARL's IPPO-FF script is not in its pip package, and HARL is PyTorch.
+Their figures were measured on this machine before this project and are printed as quoted
+references, labelled as such.
+
+    python benchmarks/bench_train.py [--quick] [--algos pem_happo,mappo] [--seeds-list 1,8,32]
+        [--configs jaxmarl-ippo-ff,harl-mpe] [--min-seconds 3] [--skip-time-to-target]
+
+Writes ``bench_results/bench_train.json`` (or ``--out``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # run as a script from anywhere, ahead of any stale install
+
+EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
+if __name__ == "__main__" and "--eigen-threads" not in sys.argv and "xla_cpu_multi_thread_eigen" not in \
+        os.environ.get("XLA_FLAGS", ""):
+    # XLA's multi-threaded Eigen pool intermittently wedges on these vmapped graphs on 2 cores (a
+    # call then sleeps forever with every thread idle); single-threaded Eigen measured as fast here.
+    # Must be set before jax creates its CPU client.
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + EIGEN_FLAG).strip()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from pemjax.config import ALGOS, ConfigError, load_config, nest, parse_override  # noqa: E402
+from pemjax.train import make_train  # noqa: E402
+
+ENV = "spread"
+
+#: name -> overrides on top of pemjax/configs/spread.toml (which holds HARL's MPE defaults)
+CONFIGS: Dict[str, Dict[str, Any]] = {
+    # JaxMARL's IPPO-FF MPE settings: small tanh MLP, 16 envs x 128 steps, 4 epochs x 4 minibatches
+    "jaxmarl-ippo-ff": {"hidden": [64, 64], "activation": "tanh", "layer_norm": False, "num_envs": 16,
+                        "rollout_len": 128, "ppo_epoch": 4, "num_minibatch": 4, "critic_epoch": 4,
+                        "critic_num_minibatch": 4},
+    # HARL's MPE settings = the file defaults: 20 envs x 200, 5 epochs x 1 minibatch, [128,128] ReLU+LN
+    "harl-mpe": {},
+}
+ALGO_LABEL = {"pem_happo": "PEM+HAPPO", "mappo": "MAPPO", "happo": "HAPPO", "haa2c": "HAA2C",
+              "pem_haa2c": "PEM+HAA2C", "pem_mappo": "PEM+MAPPO"}
+
+QUOTED = "quoted, measured before this project, not in this run"
+#: peer figures measured on this 2-core CPU before the project (from the issue text)
+PEERS = {
+    "jaxmarl_ippo_ff_1seed": {"steps_per_s": 4.6e4, "label": "JaxMARL IPPO-FF, 1 seed"},
+    "jaxmarl_ippo_ff_4seeds": {"steps_per_s": 4.9e4, "label": "JaxMARL IPPO-FF, 4 vmapped seeds (sum)"},
+    "harl_happo_torch": {"steps_per_s": 1.3e3, "label": "HARL HAPPO (PyTorch)"},
+    "jaxmarl_ippo_ff_to_-70": {"env_steps": 1.2e6, "wall_s": 30.0, "label": "JaxMARL IPPO-FF to -70"},
+}
+
+
+# ---- machine ---------------------------------------------------------------------------------------
+def machine_info() -> Dict[str, Any]:
+    model = platform.processor() or "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:
+        usable = os.cpu_count()
+    return {"cpu_model": model, "cpu_count": os.cpu_count(), "usable_cores": usable,
+            "jax_version": jax.__version__, "backend": jax.default_backend(),
+            "devices": [str(d) for d in jax.devices()], "python": platform.python_version(),
+            "platform": platform.platform()}
+
+
+def load_average() -> Optional[List[float]]:
+    try:
+        return [round(v, 2) for v in os.getloadavg()]
+    except OSError:
+        return None
+
+
+# ---- configuration ---------------------------------------------------------------------------------
+def make_config(config_name: str, algo: str, extra: Dict[str, Any]):
+    return load_config(ENV, algo, {**CONFIGS[config_name], **extra})
+
+
+class Watchdog:
+    """Exit with a one-line error if a compiled call runs longer than ``limit_s`` (a wedged XLA
+    thread pool never returns, and Python cannot interrupt it)."""
+
+    def __init__(self, limit_s: float, what: str):
+        self.timer = threading.Timer(limit_s, self._fire, args=(limit_s, what))
+        self.timer.daemon = True
+
+    @staticmethod
+    def _fire(limit_s: float, what: str) -> None:
+        print(f"bench_train: error: {what} still running after {limit_s:.0f} s -- probably a wedged XLA CPU "
+              f"thread pool; rerun (without --eigen-threads) or raise --hang-timeout", file=sys.stderr, flush=True)
+        os._exit(3)
+
+    def __enter__(self):
+        self.timer.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.timer.cancel()
+        return False
+
+
+#: seconds one compiled call may take before the watchdog ends the benchmark (--hang-timeout)
+HANG_TIMEOUT = [900.0]
+
+
+def iters_per_call(sec_per_iter: Optional[float], min_seconds: float, cap: int = 10) -> int:
+    """Iterations in one compiled call: about ``min_seconds`` of work, between 1 and ``cap``."""
+    if sec_per_iter is None or sec_per_iter <= 0:
+        return cap
+    return int(min(cap, max(1, math.ceil(min_seconds / sec_per_iter))))
+
+
+# ---- throughput ------------------------------------------------------------------------------------
+def measure_throughput(config_name: str, algo: str, seeds: int, iters: int, min_seconds: float,
+                       overrides: Dict[str, Any]) -> Dict[str, Any]:
+    base = make_config(config_name, algo, overrides)
+    cfg = make_config(config_name, algo, {**overrides, "seeds": seeds, "total_steps": iters * base.batch_size,
+                                          "eval_every": iters})
+    train = make_train(cfg)
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    ids = jnp.arange(seeds)
+    t0 = time.perf_counter()
+    compiled = jax.jit(jax.vmap(train)).lower(keys, ids).compile()
+    compile_s = time.perf_counter() - t0
+    what = f"{config_name}/{algo} x{seeds}"
+    with Watchdog(HANG_TIMEOUT[0], what + " warm-up call"):
+        out = jax.block_until_ready(compiled(keys, ids))  # untimed
+    times: List[float] = []
+    while not times or sum(times) < min_seconds:
+        keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(1), len(times)), seeds)
+        with Watchdog(HANG_TIMEOUT[0], what + " timed call"):
+            t0 = time.perf_counter()
+            out = jax.block_until_ready(compiled(keys, ids))
+            times.append(time.perf_counter() - t0)
+    if not np.all(np.isfinite(np.asarray(out["metrics"]["critic_loss"]))):
+        raise RuntimeError(f"{config_name}/{algo}: non-finite critic loss during the benchmark")
+    steps_per_call = cfg.num_iterations * cfg.batch_size * seeds
+    total = sum(times)
+    return {"config": config_name, "algo": algo, "seeds": seeds, "iters_per_call": cfg.num_iterations,
+            "calls": len(times), "timed_s": total, "compile_s": compile_s,
+            "steps_per_s": steps_per_call * len(times) / total,
+            "steps_per_s_per_seed": steps_per_call * len(times) / total / seeds,
+            "sec_per_iter": total / len(times) / cfg.num_iterations,
+            "batch_per_seed": cfg.batch_size}
+
+
+def peer_for(config_name: str, seeds: int) -> Optional[str]:
+    if config_name == "jaxmarl-ippo-ff":
+        return "jaxmarl_ippo_ff_1seed" if seeds == 1 else "jaxmarl_ippo_ff_4seeds"
+    if config_name == "harl-mpe":
+        return "harl_happo_torch"
+    return None
+
+
+# ---- time to target --------------------------------------------------------------------------------
+class EvalClock:
+    """Host callback: wall-clock time of each evaluation, per seed (iteration callbacks ignored)."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.start: Optional[float] = None
+        self.rows: Dict[int, Dict[int, tuple]] = {}  # eval iteration -> seed -> (time, return)
+
+    def __call__(self, kind: str, seed, metrics: Dict[str, Any]) -> None:
+        if kind != "eval":
+            return
+        now = time.perf_counter()
+        it = int(np.asarray(metrics["eval_iteration"]))
+        with self.lock:
+            self.rows.setdefault(it, {})[int(np.asarray(seed))] = (now, float(np.asarray(metrics["eval_return"])))
+
+
+def first_reaching(evals: Sequence[Dict[str, float]], target: float) -> Optional[Dict[str, float]]:
+    """The first evaluation (in order) whose mean return is >= target, or None."""
+    for e in evals:
+        if e["eval_return_mean"] >= target:
+            return e
+    return None
+
+
+def time_to_target(config_name: str, algo: str, seeds: int, cap_steps: int, eval_every: int, target: float,
+                   overrides: Dict[str, Any]) -> Dict[str, Any]:
+    clock = EvalClock()
+    t_setup = time.perf_counter()
+    cfg = make_config(config_name, algo, {**overrides, "seeds": seeds, "total_steps": cap_steps,
+                                          "eval_every": eval_every})
+    train = make_train(cfg, callback=clock)
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), seeds)
+    ids = jnp.arange(seeds)
+    compiled = jax.jit(jax.vmap(train)).lower(keys, ids).compile()
+    compile_s = time.perf_counter() - t_setup  # config + tracing + XLA compile
+    with Watchdog(HANG_TIMEOUT[0], f"time-to-target {config_name}/{algo}"):
+        t_start = time.perf_counter()
+        out = jax.block_until_ready(compiled(keys, ids))
+        run_s = time.perf_counter() - t_start
+
+    ev = jax.tree_util.tree_map(np.asarray, out["eval"])
+    evals = []
+    for j, it in enumerate(ev["eval_iteration"][0]):
+        times = [t for t, _ in clock.rows.get(int(it), {}).values()]
+        evals.append({"eval_iteration": int(it), "env_steps": int(ev["env_steps"][0, j]),
+                      "eval_return_mean": float(np.mean(ev["eval_return"][:, j])),
+                      "wall_s_excl_compile": (max(times) - t_start) if len(times) == seeds else float("nan")})
+    hit = first_reaching(evals, target)
+    # 32-episode evals are noisy (an untrained policy scores near -73 +- 4 on spread), so also report
+    # the first evaluation from which every later one stays at or above the target
+    stay = next((e for i, e in enumerate(evals) if all(x["eval_return_mean"] >= target for x in evals[i:])), None)
+    res = {"config": config_name, "algo": algo, "seeds": seeds, "target": target, "cap_steps": cfg.num_iterations
+           * cfg.batch_size, "eval_every_steps": cfg.eval_every * cfg.batch_size, "compile_s": compile_s,
+           "run_s": run_s, "final_eval_return": evals[-1]["eval_return_mean"], "reached": hit is not None,
+           "best_eval_return": max(e["eval_return_mean"] for e in evals), "evals": evals}
+    if hit is not None:
+        res.update({"env_steps": hit["env_steps"], "wall_s_excl_compile": hit["wall_s_excl_compile"],
+                    "wall_s_incl_compile": hit["wall_s_excl_compile"] + compile_s})
+    if stay is not None:
+        res.update({"sustained_env_steps": stay["env_steps"],
+                    "sustained_wall_s_incl_compile": stay["wall_s_excl_compile"] + compile_s})
+    res["untrained"] = untrained_baseline(train.trainer, cfg.seed)
+    return res
+
+
+def untrained_baseline(trainer, seed: int, episodes: int = 512) -> Dict[str, float]:
+    """Deterministic eval team return of freshly initialised actors over many episodes: what the
+    target has to be compared with."""
+    import dataclasses
+    from pemjax.train import Trainer
+
+    tr = Trainer(dataclasses.replace(trainer.cfg, eval_episodes=episodes, seeds=1))
+    key = jax.random.PRNGKey(seed)
+    params = tr.init(key).actor_params
+    out = jax.jit(tr.evaluate)(params, jax.random.fold_in(key, 1))
+    return {"episodes": episodes, "eval_return_mean": float(out["eval_return"]),
+            "eval_return_std": float(out["eval_return_std"]),
+            "se_of_32_episode_mean": float(out["eval_return_std"]) / math.sqrt(trainer.cfg.eval_episodes)}
+
+
+# ---- report ----------------------------------------------------------------------------------------
+def fmt_rate(x: Optional[float]) -> str:
+    return "—" if x is None or not math.isfinite(x) else f"{x:.3g}" if x < 1000 else f"{x:,.0f}"
+
+
+def throughput_table(rows: Sequence[Dict[str, Any]], comparable: bool = True) -> str:
+    lines = ["| config | algo | seeds | iters/call | compile s | env-steps/s (all seeds) | per seed | "
+             f"peer ({QUOTED}) | ours/peer |",
+             "|---|---|---:|---:|---:|---:|---:|---|---:|"]
+    for r in rows:
+        key = peer_for(r["config"], r["seeds"])
+        peer = PEERS.get(key) if key else None
+        ratio = f"{r['steps_per_s'] / peer['steps_per_s']:.2f}x" if peer else "—"
+        if peer and not comparable:
+            ratio += " (config changed by --set)"
+        peer_txt = f"{peer['label']}: {fmt_rate(peer['steps_per_s'])}" if peer else "—"
+        lines.append(f"| {r['config']} | {ALGO_LABEL.get(r['algo'], r['algo'])} | {r['seeds']} | "
+                     f"{r['iters_per_call']} | {r['compile_s']:.1f} | {fmt_rate(r['steps_per_s'])} | "
+                     f"{fmt_rate(r['steps_per_s_per_seed'])} | {peer_txt} | {ratio} |")
+    return "\n".join(lines)
+
+
+def ttt_table(rows: Sequence[Dict[str, Any]]) -> str:
+    peer = PEERS["jaxmarl_ippo_ff_to_-70"]
+    lines = ["| config | algo | seeds | target | reached at env steps | wall s (excl. compile) | "
+             "wall s (incl. compile) | compile s | stays >= target from (steps / wall s incl.) | "
+             "best / final eval return | untrained policy |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---|---|---|"]
+    for r in rows:
+        if r["reached"]:
+            at = f"{r['env_steps']:,}"
+            excl, incl = f"{r['wall_s_excl_compile']:.1f}", f"{r['wall_s_incl_compile']:.1f}"
+        else:
+            at, excl, incl = f"not reached (cap {r['cap_steps']:,})", "—", "—"
+        stay = (f"{r['sustained_env_steps']:,} / {r['sustained_wall_s_incl_compile']:.1f}"
+                if "sustained_env_steps" in r else "never")
+        u = r["untrained"]
+        base = f"{u['eval_return_mean']:.1f} (sd {u['eval_return_std']:.0f}, {u['episodes']} ep)"
+        lines.append(f"| {r['config']} | {ALGO_LABEL.get(r['algo'], r['algo'])} | {r['seeds']} | {r['target']:g} | "
+                     f"{at} | {excl} | {incl} | {r['compile_s']:.1f} | {stay} | "
+                     f"{r['best_eval_return']:.1f} / {r['final_eval_return']:.1f} | {base} |")
+    lines.append(f"| jaxmarl-ippo-ff | {peer['label']} ({QUOTED}) | 1 | -70 | ≈{peer['env_steps']:,.0f} | "
+                 f"≈{peer['wall_s']:.0f} | — | — | — | — | — |")
+    return "\n".join(lines)
+
+
+def goals(tp: Sequence[Dict[str, Any]], ttt: Sequence[Dict[str, Any]], target: float,
+          comparable: bool = True) -> List[Dict[str, Any]]:
+    """Pass/fail of the issue's goals; a goal whose measurement was not run is 'not measured', and
+    none is judged when --set changed the named configurations (``comparable`` False)."""
+    def rate(config, algo, seeds=1):
+        for r in tp:
+            if (r["config"], r["algo"], r["seeds"]) == (config, algo, seeds):
+                return r["steps_per_s"]
+        return None
+
+    out = []
+
+    def add(name, config, measured, threshold, higher_better=True, unit=""):
+        if measured is None:
+            status = "not measured"
+        elif not comparable:
+            status = "n/a (configs changed by --set)"
+        else:
+            ok = measured >= threshold if higher_better else measured <= threshold
+            status = "PASS" if ok else "FAIL"
+        out.append({"goal": name, "config": config, "measured": measured, "threshold": threshold,
+                    "unit": unit, "status": status})
+
+    jm = PEERS["jaxmarl_ippo_ff_1seed"]["steps_per_s"]
+    harl = PEERS["harl_happo_torch"]["steps_per_s"]
+    add("MAPPO 1 seed >= 1.5x JaxMARL IPPO-FF (4.6e4, quoted)", "jaxmarl-ippo-ff",
+        rate("jaxmarl-ippo-ff", "mappo"), 1.5 * jm, unit="env-steps/s")
+    add("PEM+HAPPO 1 seed >= 1.0x JaxMARL IPPO-FF (4.6e4, quoted)", "jaxmarl-ippo-ff",
+        rate("jaxmarl-ippo-ff", "pem_happo"), 1.0 * jm, unit="env-steps/s")
+    for algo in ("pem_happo", "mappo"):
+        add(f"{ALGO_LABEL[algo]} 1 seed >= 10x HARL HAPPO (1.3e3, quoted)", "harl-mpe",
+            rate("harl-mpe", algo), 10 * harl, unit="env-steps/s")
+    compiles = [r["compile_s"] for r in tp] + [r["compile_s"] for r in ttt]
+    add("every compile <= 60 s (max over all compiles)", "all", max(compiles) if compiles else None, 60.0,
+        higher_better=False, unit="s")
+    for algo in ("mappo", "pem_happo"):
+        r = next((r for r in ttt if r["algo"] == algo), None)
+        if r is None:
+            measured = None
+        else:  # judged on the sustained crossing (a single noisy eval can cross early); never = infinitely slow
+            measured = r.get("sustained_wall_s_incl_compile", float("inf"))
+        add(f"{ALGO_LABEL[algo]} reaches {target:g} (and stays) in <= 60 s wall, compile included",
+            "jaxmarl-ippo-ff", measured, 60.0, higher_better=False, unit="s")
+    return out
+
+
+def goals_table(rows: Sequence[Dict[str, Any]]) -> str:
+    lines = ["| goal | config | measured | threshold | result |", "|---|---|---:|---:|---|"]
+    for g in rows:
+        m = g["measured"]
+        m_txt = "—" if m is None else ("not reached" if m == float("inf") else fmt_rate(m) if g["unit"] !=
+                                       "s" else f"{m:.1f}")
+        t_txt = fmt_rate(g["threshold"]) if g["unit"] != "s" else f"{g['threshold']:.0f}"
+        m_unit = "" if m is None or m == float("inf") else f" {g['unit']}"
+        lines.append(f"| {g['goal']} | {g['config']} | {m_txt}{m_unit} | {t_txt} {g['unit']} | {g['status']} |")
+    return "\n".join(lines)
+
+
+def _finite(x: Any) -> Any:
+    """JSON has no inf/nan: write them as null (a goal's "not reached" keeps its status text)."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    return x
+
+
+# ---- command line ----------------------------------------------------------------------------------
+def _fail(msg: str) -> None:
+    print(f"bench_train: error: {msg}", file=sys.stderr)
+    sys.exit(2)
+
+
+def _list(text: str, flag: str, allowed: Sequence[str]) -> List[str]:
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    if not items:
+        _fail(f"{flag} is empty; give a comma-separated list from: {', '.join(allowed)}")
+    for t in items:
+        if t not in allowed:
+            _fail(f"{flag}: unknown {t!r}; valid: {', '.join(allowed)}")
+    return items
+
+
+def _int_list(text: str, flag: str) -> List[int]:
+    try:
+        vals = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        _fail(f"{flag} {text!r} must be comma-separated positive integers, e.g. 1,8,32")
+    if not vals or any(v < 1 for v in vals):
+        _fail(f"{flag} {text!r} must be comma-separated positive integers, e.g. 1,8,32")
+    return vals
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2
+        _fail(f"{message} (see --help)")
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = _Parser(description=__doc__.splitlines()[0])
+    p.add_argument("--algos", default="pem_happo,mappo", help="comma-separated, from: " + ", ".join(ALGOS))
+    p.add_argument("--seeds-list", default=None, help="vmapped seed counts (default 1,8,32; --quick: 1,8)")
+    p.add_argument("--configs", default=",".join(CONFIGS), help="comma-separated, from: " + ", ".join(CONFIGS))
+    p.add_argument("--min-seconds", type=float, default=None,
+                   help="timed seconds per measurement, after compile and a warm-up call (default 3; --quick 1.5)")
+    p.add_argument("--quick", action="store_true", help="1 and 8 seeds only, shorter timing")
+    p.add_argument("--skip-time-to-target", action="store_true", help="throughput only")
+    p.add_argument("--target", type=float, default=-70.0, help="eval team return to reach (default -70)")
+    p.add_argument("--ttt-cap", type=float, default=3e6, help="time-to-target: env steps cap per seed (default 3e6)")
+    p.add_argument("--ttt-eval-every", type=int, default=5, help="time-to-target: evaluate every N iterations")
+    p.add_argument("--ttt-seeds", type=int, default=1, help="time-to-target: vmapped seeds (criterion on their mean)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="extra config override applied to every configuration (marked in the output)")
+    p.add_argument("--eigen-threads", action="store_true",
+                   help=f"keep XLA's multi-threaded Eigen pool (default: {EIGEN_FLAG}, see the note at the top)")
+    p.add_argument("--hang-timeout", type=float, default=900.0,
+                   help="seconds one compiled call may run before the benchmark exits as hung (default 900)")
+    p.add_argument("--out", default=str(ROOT / "bench_results" / "bench_train.json"), help="JSON output path")
+    a = p.parse_args(argv)
+    a.algos = _list(a.algos, "--algos", ALGOS)
+    a.configs = _list(a.configs, "--configs", tuple(CONFIGS))
+    a.seeds_list = _int_list(a.seeds_list or ("1,8" if a.quick else "1,8,32"), "--seeds-list")
+    if a.min_seconds is None:
+        a.min_seconds = 1.5 if a.quick else 3.0
+    if not (a.min_seconds >= 0 and math.isfinite(a.min_seconds)):
+        _fail(f"--min-seconds {a.min_seconds} must be a finite number >= 0")
+    if not (a.ttt_cap >= 1 and float(a.ttt_cap).is_integer()):
+        _fail(f"--ttt-cap {a.ttt_cap} must be a whole number of env steps >= 1 (e.g. 3e6)")
+    a.ttt_cap = int(a.ttt_cap)
+    if not a.hang_timeout > 0:
+        _fail(f"--hang-timeout {a.hang_timeout} must be > 0 seconds")
+    for flag, v in (("--ttt-eval-every", a.ttt_eval_every), ("--ttt-seeds", a.ttt_seeds)):
+        if v < 1:
+            _fail(f"{flag} {v} must be a positive integer")
+    try:
+        a.overrides = nest(dict(parse_override(o) for o in a.overrides))
+        for c in a.configs:  # bad keys/values fail now, before anything compiles
+            for algo in a.algos:
+                make_config(c, algo, a.overrides)
+    except ConfigError as e:
+        _fail(str(e))
+    return a
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    HANG_TIMEOUT[0] = a.hang_timeout
+    info = machine_info()
+    info["xla_flags"] = os.environ.get("XLA_FLAGS", "")
+    load_start = load_average()
+    tag = f" + overrides {json.dumps(a.overrides)}" if a.overrides else ""
+    print(f"# bench_train — {ENV}, {info['cpu_model']}, {info['usable_cores']} cores, jax {info['jax_version']} "
+          f"({info['backend']}), XLA_FLAGS={info['xla_flags']!r}, load average at start {load_start}")
+    print("configs: " + "; ".join(f"{c}{tag} = {json.dumps(CONFIGS[c]) if CONFIGS[c] else 'pemjax/configs/mpe.toml'}"
+                                  for c in a.configs), flush=True)
+
+    tp: List[Dict[str, Any]] = []
+    for c in a.configs:
+        for algo in a.algos:
+            prev = None
+            for seeds in sorted(a.seeds_list):
+                # scale the previous per-iteration time linearly in seeds (CPU vmap is ~linear) to size a call
+                est = prev["sec_per_iter"] * seeds / prev["seeds"] if prev else None
+                iters = iters_per_call(est, a.min_seconds)
+                r = measure_throughput(c, algo, seeds, iters, a.min_seconds, a.overrides)
+                tp.append(r)
+                prev = r
+                print(f"  {c}{tag} {ALGO_LABEL.get(algo, algo)} x{seeds}: {fmt_rate(r['steps_per_s'])} env-steps/s "
+                      f"(compile {r['compile_s']:.1f} s, {r['calls']} calls x {r['iters_per_call']} it)", flush=True)
+
+    ttt: List[Dict[str, Any]] = []
+    if not a.skip_time_to_target:
+        for algo in [x for x in ("mappo", "pem_happo") if x in a.algos] or a.algos[:1]:
+            r = time_to_target("jaxmarl-ippo-ff", algo, a.ttt_seeds, a.ttt_cap, a.ttt_eval_every, a.target,
+                               a.overrides)
+            ttt.append(r)
+            state = (f"reached at {r['env_steps']:,} steps, {r['wall_s_incl_compile']:.1f} s incl. compile"
+                     if r["reached"] else f"not reached within {r['cap_steps']:,} steps")
+            print(f"  time to {a.target:g}: jaxmarl-ippo-ff{tag} {ALGO_LABEL.get(algo, algo)}: {state}", flush=True)
+
+    g = goals(tp, ttt, a.target, comparable=not a.overrides)
+    load_end = load_average()
+    print(f"\n## Training throughput on {ENV} (env-steps/s; config named per row{tag})\n")
+    print(throughput_table(tp, comparable=not a.overrides))
+    if ttt:
+        print(f"\n## Wall time to eval team return >= {a.target:g} ({ENV}, eval every {a.ttt_eval_every} "
+              f"iterations){tag}\n")
+        print(ttt_table(ttt))
+    print("\n## Goals\n")
+    print(goals_table(g))
+    print(f"\nPeer figures are {QUOTED}. Machine shared with other work: load average "
+          f"{load_start} at start, {load_end} at end (1/5/15 min).")
+
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    result = {"env": ENV, "machine": info, "load_average_start": load_start, "load_average_end": load_end,
+              "args": {k: v for k, v in vars(a).items()}, "configs": {c: CONFIGS[c] for c in a.configs},
+              "peers_quoted": {"note": QUOTED, **PEERS}, "throughput": tp, "time_to_target": ttt, "goals": g}
+    tmp = out.with_name(f".{out.name}.tmp")
+    tmp.write_text(json.dumps(_finite(result), indent=2, default=str))
+    os.replace(tmp, out)
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,115 @@
+"""Smoke tests of benchmarks/bench_train.py and experiments/learning_check.py: bad arguments are
+one-line errors (exit 2) before anything compiles; one minuscule run of each prints its table and
+writes its JSON (one jit compile each, MAPPO, tiny shapes)."""
+import dataclasses
+import importlib.util
+import json
+from pathlib import Path
+
+import jax
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load(rel: str):
+    spec = importlib.util.spec_from_file_location(Path(rel).stem, ROOT / rel)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("script,argv,needle", [
+    ("benchmarks/bench_train.py", ["--algos", "ppo"], "unknown 'ppo'"),
+    ("benchmarks/bench_train.py", ["--configs", "nope"], "valid: jaxmarl-ippo-ff, harl-mpe"),
+    ("benchmarks/bench_train.py", ["--seeds-list", "0,8"], "positive integers"),
+    ("benchmarks/bench_train.py", ["--min-seconds", "-1"], ">= 0"),
+    ("benchmarks/bench_train.py", ["--set", "num_minibatch=7"], "must divide"),
+    ("benchmarks/bench_train.py", ["--ttt-cap", "1.5"], "whole number"),
+    ("experiments/learning_check.py", ["--envs", "spread,moon"], "unknown 'moon'"),
+    ("experiments/learning_check.py", ["--algos", "ppo"], "unknown 'ppo'"),
+    ("experiments/learning_check.py", ["--steps", "0"], ">= 1"),
+    ("experiments/learning_check.py", ["--steps", "lots"], "not a number"),
+    ("experiments/learning_check.py", ["--seeds", "0"], "positive"),
+])
+def test_bad_arguments_are_one_line_errors(script, argv, needle, capsys):
+    with pytest.raises(SystemExit) as exc:
+        _load(script).parse_args(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], err
+
+
+def test_bench_train_goals_judge_thresholds():
+    bt = _load("benchmarks/bench_train.py")
+    tp = [{"config": "jaxmarl-ippo-ff", "algo": "mappo", "seeds": 1, "steps_per_s": 7.0e4, "compile_s": 61.0},
+          {"config": "jaxmarl-ippo-ff", "algo": "pem_happo", "seeds": 1, "steps_per_s": 4.5e4, "compile_s": 20.0}]
+    ttt = [{"algo": "mappo", "reached": True, "wall_s_incl_compile": 15.0, "sustained_wall_s_incl_compile": 59.0,
+            "compile_s": 10.0},
+           {"algo": "pem_happo", "reached": True, "wall_s_incl_compile": 20.0, "compile_s": 10.0}]  # never stays
+    status = {g["goal"].split(" >=")[0].split(" reaches")[0] + "|" + g["config"]: g["status"]
+              for g in bt.goals(tp, ttt, -70.0)}
+    # 7.0e4 >= 1.5 * 4.6e4 = 6.9e4; 4.5e4 < 4.6e4; harl-mpe rows absent; max compile 61 s > 60 s
+    assert status["MAPPO 1 seed|jaxmarl-ippo-ff"] == "PASS"
+    assert status["PEM+HAPPO 1 seed|jaxmarl-ippo-ff"] == "FAIL"
+    assert status["PEM+HAPPO 1 seed|harl-mpe"] == "not measured"
+    assert status["every compile <= 60 s (max over all compiles)|all"] == "FAIL"
+    assert status["MAPPO|jaxmarl-ippo-ff"] == "PASS"
+    assert status["PEM+HAPPO|jaxmarl-ippo-ff"] == "FAIL"  # crossed once but never stayed: a miss
+    # with --set overrides nothing measured is judged against the quoted peers
+    judged = [g["status"] for g in bt.goals(tp, ttt, -70.0, comparable=False) if g["measured"] is not None]
+    assert len(judged) == 5 and all(st.startswith("n/a") for st in judged)
+
+
+def test_first_reaching_and_iters_per_call():
+    bt = _load("benchmarks/bench_train.py")
+    evals = [{"eval_return_mean": v} for v in (-80.0, -70.5, -70.0, -75.0, -60.0)]
+    assert bt.first_reaching(evals, -70.0) is evals[2]
+    assert bt.first_reaching(evals, -50.0) is None
+    assert bt.iters_per_call(None, 3.0) == 10
+    assert bt.iters_per_call(0.7, 3.0) == 5      # ceil(3 / 0.7)
+    assert bt.iters_per_call(8.0, 3.0) == 1
+    assert bt.iters_per_call(0.01, 3.0) == 10
+
+
+def test_bench_train_tiny_run(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    argv = ["--configs", "jaxmarl-ippo-ff", "--algos", "mappo", "--seeds-list", "2", "--min-seconds", "0",
+            "--skip-time-to-target", "--set", "num_envs=2", "--set", "rollout_len=8", "--set", "hidden=[8]",
+            "--set", "num_minibatch=2", "--set", "critic_num_minibatch=2", "--set", "eval_episodes=2",
+            "--out", str(out)]
+    assert _load("benchmarks/bench_train.py").main(argv) == 0
+    stdout = capsys.readouterr().out
+    assert "| jaxmarl-ippo-ff | MAPPO | 2 | 10 |" in stdout
+    assert "quoted, measured before this project, not in this run" in stdout
+    res = json.loads(out.read_text())
+    (row,) = res["throughput"]
+    # steps/s is (iterations x batch x seeds x calls) / timed seconds, batch = 2 envs x 8 steps
+    assert row["batch_per_seed"] == 16 and row["iters_per_call"] == 10
+    assert row["steps_per_s"] == pytest.approx(10 * 16 * 2 * row["calls"] / row["timed_s"])
+    assert res["machine"]["jax_version"] == jax.__version__ and res["machine"]["backend"] == jax.default_backend()
+    assert all(g["status"] in ("not measured", "n/a (configs changed by --set)") for g in res["goals"])
+
+
+def test_learning_check_tiny_run(tmp_path, monkeypatch, capsys):
+    lc = _load("experiments/learning_check.py")
+    real = lc.config_for
+
+    def tiny(env, algo, steps, seeds):  # a minuscule network/batch, the script's logic unchanged
+        cfg = real(env, algo, steps, seeds)
+        return dataclasses.replace(cfg, num_envs=2, rollout_len=8, hidden=(8,), eval_episodes=2, eval_every=1)
+
+    monkeypatch.setattr(lc, "config_for", tiny)
+    lc.main(["--steps", "32", "--seeds", "2", "--envs", "spread", "--algos", "mappo", "--out", str(tmp_path / "res"),
+             "--runs", str(tmp_path / "runs"), "--no-progress"])
+    res = json.loads((tmp_path / "res" / "learning_check.json").read_text())
+    (row,) = res["runs"]
+    verdict = "met" if row["final_mean"] >= -65 else f"missed by {-65 - row['final_mean']:.2f}"
+    assert (f"| spread | MAPPO | 32 | 2 | {row['final_mean']:.2f} ± {row['final_ci95']:.2f} | -65 | {verdict} |"
+            in capsys.readouterr().out)
+    assert row["steps_per_seed"] == 32 and row["seeds"] == 2 and row["target"] == -65.0
+    assert len(row["curve_env_steps"]) == 2 and len(row["curve_eval_return"]) == 2   # 2 iterations, eval each
+    assert row["met"] == (row["final_mean"] >= -65.0)
+    assert (tmp_path / "res" / "learning_check.png").stat().st_size > 0
+    assert Path(row["run_dir"]).is_dir() and (Path(row["run_dir"]) / "summary.json").exists()
