@@ -50,6 +50,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from pemjax.cliutil import comma_list  # noqa: E402
 from pemjax.config import ALGOS, ConfigError, load_config, nest, parse_override  # noqa: E402
 from pemjax.train import make_train  # noqa: E402
 
@@ -390,13 +391,7 @@ def _fail(msg: str) -> None:
 
 
 def _list(text: str, flag: str, allowed: Sequence[str]) -> List[str]:
-    items = [t.strip() for t in text.split(",") if t.strip()]
-    if not items:
-        _fail(f"{flag} is empty; give a comma-separated list from: {', '.join(allowed)}")
-    for t in items:
-        if t not in allowed:
-            _fail(f"{flag}: unknown {t!r}; valid: {', '.join(allowed)}")
-    return items
+    return comma_list(text, flag, allowed, _fail)
 
 
 def _int_list(text: str, flag: str) -> List[int]:

@@ -33,6 +33,7 @@ if __name__ == "__main__" and "xla_cpu_multi_thread_eigen" not in os.environ.get
 
 import numpy as np  # noqa: E402
 
+from pemjax.cliutil import comma_list  # noqa: E402
 from pemjax.config import ALGOS, ConfigError, load_config  # noqa: E402
 from pemjax.stats import mean_ci95  # noqa: E402
 
@@ -53,13 +54,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _list(text: str, flag: str, allowed: Sequence[str]) -> List[str]:
-    items = [t.strip() for t in text.split(",") if t.strip()]
-    if not items:
-        _fail(f"{flag} is empty; give a comma-separated list from: {', '.join(allowed)}")
-    for t in items:
-        if t not in allowed:
-            _fail(f"{flag}: unknown {t!r}; valid: {', '.join(allowed)}")
-    return items
+    return comma_list(text, flag, allowed, _fail)
 
 
 def parse_args(argv=None) -> argparse.Namespace:

@@ -16,6 +16,7 @@ import optax
 
 from pemjax import pem as P
 from pemjax.algorithms.losses import OBJECTIVES, global_norm
+from pemjax.algorithms.minibatch import shuffled_minibatches
 from pemjax.rollout import ActorSet
 
 
@@ -87,16 +88,9 @@ class ActorUpdate:
 
     def _epochs(self, key, params, opt_state, pem_state, batch: Dict[str, jax.Array], make_objective):
         """``ppo_epoch`` x ``num_minibatch`` steps over ``batch`` (leading axis = samples)."""
-        size = jax.tree_util.tree_leaves(batch)[0].shape[0]
-        m = self.num_minibatch
-
         def epoch(carry, k):
             params, opt_state, pem_state = carry
-            if m > 1:
-                perm = jax.random.permutation(k, size)
-                shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape((m, size // m) + x.shape[1:]), batch)
-            else:
-                shuffled = jax.tree_util.tree_map(lambda x: x[None], batch)
+            shuffled = shuffled_minibatches(k, batch, self.num_minibatch)
 
             def minibatch(carry, mb):
                 params, opt_state, pem_state = carry

@@ -12,6 +12,7 @@ import optax
 
 from pemjax import valuenorm as VN
 from pemjax.algorithms.losses import critic_loss, global_norm
+from pemjax.algorithms.minibatch import shuffled_minibatches
 from pemjax.networks import Critic
 
 
@@ -36,15 +37,10 @@ class CriticUpdate:
 
     def __call__(self, key, params, opt_state, vnorm, global_state, old_values, returns):
         """``global_state [B, G]``, ``old_values [B]`` (normalised scale), ``returns [B]`` (raw)."""
-        size, m = returns.shape[0], self.num_minibatch
         batch = {"gs": global_state, "v_old": old_values, "ret": returns}
 
         def epoch(carry, k):
-            if m > 1:
-                perm = jax.random.permutation(k, size)
-                mbs = jax.tree_util.tree_map(lambda x: x[perm].reshape((m, size // m) + x.shape[1:]), batch)
-            else:
-                mbs = jax.tree_util.tree_map(lambda x: x[None], batch)
+            mbs = shuffled_minibatches(k, batch, self.num_minibatch)
 
             def minibatch(carry, mb):
                 params, opt_state, vnorm = carry
