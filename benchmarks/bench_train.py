@@ -41,9 +41,9 @@ sys.path.insert(0, str(ROOT))  # run as a script from anywhere, ahead of any sta
 EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
 if __name__ == "__main__" and "--eigen-threads" not in sys.argv and "xla_cpu_multi_thread_eigen" not in \
         os.environ.get("XLA_FLAGS", ""):
-    # XLA's multi-threaded Eigen pool intermittently wedges on these vmapped graphs on 2 cores (a
-    # call then sleeps forever with every thread idle); single-threaded Eigen measured as fast here.
-    # Must be set before jax creates its CPU client.
+    # A guard: training calls once wedged on 2 cores, every thread idle (root cause, a batched LAPACK
+    # QR in the initializer, is fixed in pemjax/networks.py); single-threaded Eigen measured as fast
+    # here. Must be set before jax creates its CPU client.
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + EIGEN_FLAG).strip()
 
 import jax  # noqa: E402

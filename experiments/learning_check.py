@@ -26,9 +26,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run as a script from anywhere, ahead of any stale install
 
 if __name__ == "__main__" and "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-    # XLA's multi-threaded Eigen pool intermittently wedges on vmapped training graphs on this 2-core
-    # machine (seen in benchmarks/bench_train.py); single-threaded Eigen measured as fast. Set before
-    # jax creates its CPU client; an explicit XLA_FLAGS setting wins.
+    # A guard: training calls once wedged on this 2-core machine (root cause, a batched LAPACK QR in
+    # the initializer, is fixed in pemjax/networks.py); single-threaded Eigen measured as fast.
+    # Set before jax creates its CPU client; an explicit XLA_FLAGS setting wins.
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
 
 import numpy as np  # noqa: E402
