@@ -215,7 +215,9 @@ def plot_curve(ev: Dict[str, np.ndarray], cfg: Config, path: Path) -> None:
     x = ev["env_steps"][0]
     mean, ci = mean_ci95(ev["eval_return"], axis=0)
     fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
-    ax.plot(x, mean, lw=2, label=f"{cfg.algo} (mean of {cfg.seeds} seeds)")
+    for i, curve in enumerate(ev["eval_return"]):
+        ax.plot(x, curve, lw=0.8, alpha=0.35, color="C0", label="seeds" if i == 0 else None)
+    ax.plot(x, mean, lw=2, color="C0", label=f"{cfg.algo} (mean of {cfg.seeds} seeds)")
     ax.fill_between(x, mean - ci, mean + ci, alpha=0.25, label="95% CI")
     ax.set_xlabel("environment steps per seed")
     ax.set_ylabel("eval team return")
