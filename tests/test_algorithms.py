@@ -188,3 +188,20 @@ def test_orthogonal_init_is_sign_corrected_qr_without_lapack():
                                           "eval_every": 1, "eval_episodes": 1})
     hlo = jax.jit(jax.vmap(make_train(cfg))).lower(jax.random.split(jax.random.PRNGKey(0), 2)).as_text()
     assert "lapack" not in hlo.lower()
+
+
+def test_value_norm_is_debiased_ema():
+    from pemjax import valuenorm as VN
+    rng = np.random.default_rng(5)
+    s = VN.valuenorm_init()
+    m = sq = d = 0.0
+    beta = 0.99999
+    for _ in range(4):
+        x = rng.normal(3.0, 2.0, size=200)
+        s = VN.valuenorm_update(s, jnp.asarray(x, jnp.float32))
+        m, sq, d = beta * m + (1 - beta) * x.mean(), beta * sq + (1 - beta) * (x * x).mean(), beta * d + (1 - beta)
+    mean, var = m / d, max(sq / d - (m / d) ** 2, 1e-2)
+    y = np.array([-1.0, 0.5, 7.0])
+    np.testing.assert_allclose(VN.normalize(s, jnp.asarray(y)), (y - mean) / np.sqrt(var), rtol=1e-4)
+    np.testing.assert_allclose(VN.denormalize(s, VN.normalize(s, jnp.asarray(y))), y, rtol=1e-4)
+    np.testing.assert_array_equal(VN.normalize(s, jnp.asarray(y), enabled=False), y)
