@@ -47,3 +47,6 @@ def make(name: str, **kwargs):
 
 register("spread", "envs.mpe.spread:SimpleSpread")
 register("reference", "envs.mpe.reference:SimpleReference")
+register("sar", "envs.sar:SearchAndRescue", continuous=True)
+register("sar_discrete", "envs.sar:SearchAndRescue", continuous=False)
+register("sar_swarm", "envs.sar:sar_swarm")
