@@ -100,7 +100,8 @@ def _train(args) -> int:
     from pemjax.runner import run_training
     res = run_training(cfg, out_root=Path(args.out), progress=not args.no_progress, plot=not args.no_plot)
     s = res["summary"]
-    line = (f"done: {s['env']}/{s['algo']} {s['seeds']} seeds x {s['total_steps']:,} steps | "
+    seeds = f"{s['seeds']} seed" + ("s" if s["seeds"] != 1 else "")
+    line = (f"done: {s['env']}/{s['algo']} {seeds} x {s['total_steps']:,} steps | "
             f"final eval team return {s['final_eval_return_mean']:.2f} ± {s['final_eval_return_ci95']:.2f} (95% CI)")
     if "final_eval_normalized_return_mean" in s:
         line += f" | normalized {s['final_eval_normalized_return_mean']:.3f}"
