@@ -46,7 +46,9 @@ class Config:
     env: str = "spread"
     #: keyword arguments for envs.make (e.g. {"continuous": False})
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
-    algo: str = "pem_happo"
+    #: the default PEM settings (pem.mode "off") belong to plain HAPPO; load_config applies the
+    #: pem_* variants' defaults (ALGO_DEFAULTS)
+    algo: str = "happo"
     seeds: int = 1
     seed: int = 0
     #: environment steps per seed (each step of one parallel environment counts once)
@@ -244,6 +246,8 @@ def validate(cfg: Config) -> Config:
         _fail("entropy_coef", cfg.entropy_coef, "must be a finite number >= 0")
     if not (cfg.value_loss_coef >= 0 and math.isfinite(cfg.value_loss_coef)):
         _fail("value_loss_coef", cfg.value_loss_coef, "must be a finite number >= 0")
+    if cfg.num_iterations * cfg.batch_size >= 2**31:  # step counters are int32 on device
+        _fail("total_steps", cfg.total_steps, "must stay below 2**31 env steps per seed (int32 counters)")
     if cfg.batch_size % cfg.num_minibatch:
         _fail("num_minibatch", cfg.num_minibatch,
               f"must divide the batch num_envs*rollout_len = {cfg.batch_size}")

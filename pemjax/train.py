@@ -140,10 +140,14 @@ class Trainer:
 
         init = (state, obs, jnp.zeros((cfg.eval_episodes,), bool), zeros, zeros)
         (_, _, seen, ret, norm), _ = jax.lax.scan(body, init, jax.random.split(k_run, env.max_steps))
-        out = {"eval_return": jnp.mean(ret), "eval_return_std": jnp.std(ret),
+        # every registered env ends an episode within max_steps; statistics use completed ones only
+        n = jnp.maximum(jnp.sum(seen), 1)
+        mean = jnp.sum(jnp.where(seen, ret, 0.0)) / n
+        out = {"eval_return": mean,
+               "eval_return_std": jnp.sqrt(jnp.sum(jnp.where(seen, (ret - mean) ** 2, 0.0)) / n),
                "eval_completed": jnp.mean(seen.astype(jnp.float32))}
         if self.has_normalized_return:
-            out["eval_normalized_return"] = jnp.mean(norm)
+            out["eval_normalized_return"] = jnp.sum(jnp.where(seen, norm, 0.0)) / n
         return out
 
 

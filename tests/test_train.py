@@ -48,6 +48,7 @@ def test_train_runs_deterministic_and_seeds_differ(algo, extra):
     for k in ("critic_loss", "actor_objective", "entropy"):
         assert np.all(np.isfinite(np.asarray(met[k]))), k
     assert np.all(np.isfinite(np.asarray(ev["eval_return"])))
+    np.testing.assert_array_equal(np.asarray(ev["eval_completed"]), 1.0)  # 25-step episodes all finish
     # every env has finished a 25-step spread episode within 3 x 10 steps: completed episodes are counted
     assert int(np.sum(np.asarray(met["episodes"]))) > 0
     # same keys -> bitwise identical; different seeds -> different runs
@@ -81,6 +82,7 @@ def test_train_runs_deterministic_and_seeds_differ(algo, extra):
     (["--set", "env_kwargs.num_agents=1"], "num_agents"),
     (["--set", "hidden=0"], "hidden"),
     (["--set", "gamma=1.5"], "[0, 1]"),
+    (["--steps", "3e9"], "2**31"),
 ])
 def test_cli_bad_input_one_line_exit_2_nothing_written(tmp_path, capsys, argv, needle):
     out = tmp_path / "runs"
