@@ -131,7 +131,7 @@ def test_float64_port_is_mpe2_many_episodes(module, continuous, kw):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("module,continuous,kw", [c for c in CONFIGS if c[0] is simple_reference_v3])
+@pytest.mark.parametrize("module,continuous,kw", [c for c in CONFIGS if c.values[0] is simple_reference_v3])
 def test_float32_free_rollouts_match_mpe2_many_episodes(module, continuous, kw):
     """Strict 1e-4 on every one of 500 float32 episodes. Only for reference: in spread, long
     agent-agent contacts amplify rounding ~1.66x per step in mpe2's own dynamics, so over 500
