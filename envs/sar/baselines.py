@@ -1,0 +1,81 @@
+"""Scripted and random SAR baselines, evaluated in one vmapped call:
+
+    python -m envs.sar.baselines [--env sar] [--episodes 256] [--seed 0]
+
+Prints, for each policy, the mean normalized return (rescued / victims at episode end, the
+paper's Fig. 3 axis) and the mean team return over ``--episodes`` episodes, with 95% CIs.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Callable, Dict
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from envs.sar.env import SearchAndRescue
+from envs.sar.scripted import scripted_policy
+from envs.wrappers import EpisodeStatsWrapper
+
+SAR_NAMES = ("sar", "sar_discrete", "sar_swarm")
+
+
+def evaluate(env: SearchAndRescue, policy: Callable, key: jax.Array, episodes: int) -> Dict[str, np.ndarray]:
+    """Per-episode normalized and team returns of ``policy(key, obs)`` over fresh episodes."""
+    wrapped = EpisodeStatsWrapper(env)
+
+    def episode(k):
+        k_reset, k_run = jax.random.split(k)
+        obs, state = wrapped.reset(k_reset)
+
+        def body(carry, k_step):
+            obs, state, done, norm, ret = carry
+            k_act, k_env = jax.random.split(k_step)
+            obs, state, _, _, _, info = wrapped.step(k_env, state, policy(k_act, obs))
+            first = info["episode_done"] & ~done
+            norm = jnp.where(first, info["episode_normalized_return"], norm)
+            ret = jnp.where(first, info["episode_team_return"], ret)
+            return (obs, state, done | info["episode_done"], norm, ret), None
+
+        init = (obs, state, jnp.array(False), jnp.array(0.0), jnp.array(0.0))
+        (_, _, done, norm, ret), _ = jax.lax.scan(body, init, jax.random.split(k_run, env.max_steps))
+        return done, norm, ret
+
+    done, norm, ret = jax.device_get(jax.jit(jax.vmap(episode))(jax.random.split(key, episodes)))
+    if not done.all():  # cannot happen: every episode is truncated at max_steps
+        raise RuntimeError(f"{int((~done).sum())} episodes did not end within max_steps={env.max_steps}")
+    return {"normalized_return": norm, "team_return": ret}
+
+
+def main(argv=None) -> int:
+    from pemjax.stats import mean_ci95
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="sar", help=f"one of {', '.join(SAR_NAMES)}")
+    p.add_argument("--episodes", type=int, default=256, help="episodes per policy (default 256)")
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args(argv)
+    if a.env not in SAR_NAMES:
+        print(f"sar baselines: error: unknown env {a.env!r}; valid: {', '.join(SAR_NAMES)}", file=sys.stderr)
+        return 2
+    if a.episodes < 2:
+        print(f"sar baselines: error: --episodes {a.episodes} must be >= 2 (for a CI)", file=sys.stderr)
+        return 2
+    env = envs.make(a.env)
+    key = jax.random.PRNGKey(a.seed)
+    policies = {"scripted": scripted_policy(env), "random": lambda k, obs: env.sample_actions(k)}
+    print(f"{a.env}: {a.episodes} episodes per policy, max_steps={env.max_steps}")
+    print("| policy | normalized return (mean ± 95% CI) | team return (mean ± 95% CI) |")
+    print("|---|---|---|")
+    for name, pol in policies.items():
+        r = evaluate(env, pol, key, a.episodes)
+        (nm, nc), (tm, tc) = mean_ci95(r["normalized_return"]), mean_ci95(r["team_return"])
+        print(f"| {name} | {nm:.3f} ± {nc:.3f} | {tm:.2f} ± {tc:.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
