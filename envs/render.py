@@ -250,16 +250,20 @@ def spread_greedy_policy(env: MultiAgentEnv, gain: float = 1.5, damping: float =
 def main(argv: Optional[Sequence[str]] = None) -> None:
     from envs import make
 
-    p = argparse.ArgumentParser(description="Render a scripted spread episode to GIF and PNG.")
+    p = argparse.ArgumentParser(description="Render a scripted episode (spread, sar*) to GIF and PNG.")
     p.add_argument("--env", default="spread")
     p.add_argument("--out", default="docs/images")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--random", action="store_true", help="random actions instead of the greedy policy")
     args = p.parse_args(argv)
     env = make(args.env)
-    policy = None if args.random or args.env != "spread" else spread_greedy_policy(env)
+    policy, label = None, "random actions"
+    if not args.random and args.env == "spread":
+        policy, label = spread_greedy_policy(env), "scripted: greedy landmark assignment"
+    elif not args.random and args.env.startswith("sar"):
+        from envs.sar import scripted_policy
+        policy, label = scripted_policy(env), "scripted: scouts sweep, rescuers winch"
     states = rollout_states(env, jax.random.PRNGKey(args.seed), policy)
-    label = "random actions" if policy is None else "scripted: greedy landmark assignment"
     for ext in (".gif", ".png"):
         out = render_episode(env, states, Path(args.out) / f"{args.env}{ext}", title=f"{args.env} — {label}")
         print(f"wrote {out} ({out.stat().st_size} bytes)")
