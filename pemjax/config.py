@@ -17,8 +17,7 @@ from typing import Any, Dict, Mapping, Optional, Tuple
 CONFIG_DIR = Path(__file__).parent / "configs"
 
 ALGOS = ("happo", "haa2c", "mappo", "pem_happo", "pem_haa2c", "pem_mappo")
-PEM_MODES = ("off", "scalar", "gradient")
-PEM_ROLES = ("paper", "pnm")
+from pemjax.pem import PEM_MODES, PEM_ROLES  # one definition, in the PEM module
 ACTIVATIONS = ("relu", "tanh")
 
 
