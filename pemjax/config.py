@@ -14,10 +14,11 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Tuple
 
+from pemjax.pem import PEM_MODES, PEM_ROLES  # one definition, in the PEM module
+
 CONFIG_DIR = Path(__file__).parent / "configs"
 
 ALGOS = ("happo", "haa2c", "mappo", "pem_happo", "pem_haa2c", "pem_mappo")
-from pemjax.pem import PEM_MODES, PEM_ROLES  # one definition, in the PEM module
 ACTIVATIONS = ("relu", "tanh")
 
 
