@@ -10,12 +10,13 @@ SEEDS ?= 4
 STEPS ?=
 TRAIN_ARGS ?=
 
-.PHONY: setup test test-slow train bench-env bench-train render clean help
+.PHONY: setup test test-slow train resume bench-env bench-train render clean help
 
 help:
 	@echo "make train ENV=spread [ALGO=pem_happo SEEDS=4 STEPS=2000000]   train (creates .venv)"
 	@echo "make test                                                       fast test suite"
 	@echo "make test-slow                                                  slow learning / parity tests"
+	@echo "make resume RUN=runs/<time>_<env>_<algo>                       continue a killed run"
 	@echo "make bench-env | bench-train                                    throughput benchmarks"
 	@echo "make setup                                                      install .venv only"
 
@@ -35,6 +36,10 @@ test-slow: $(STAMP)
 
 train: $(STAMP)
 	$(PY) -m pemjax train --env $(ENV) --algo $(ALGO) --seeds $(SEEDS) $(if $(STEPS),--steps $(STEPS),) $(TRAIN_ARGS)
+
+resume: $(STAMP)
+	@test -n "$(RUN)" || { echo "make resume: set RUN=runs/<time>_<env>_<algo> (a run directory to continue)"; exit 2; }
+	$(PY) -m pemjax train --resume $(RUN) $(TRAIN_ARGS)
 
 # JaxMARL (the peer in the benchmarks) lives in its own venv: it pins other gymnasium versions.
 PEERS := .venv-peers

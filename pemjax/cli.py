@@ -1,13 +1,16 @@
 """Command line: ``python -m pemjax train --env spread --algo pem_happo --seeds 4 --steps 2e6``.
 
-Every bad input (unknown env/algo/PEM mode, impossible value, unknown key) is one line on stderr
-and exit status 2, before anything compiles or is written."""
+Every bad input (unknown env/algo/PEM mode, impossible value, unknown key, a ``--resume`` directory
+whose config differs or whose checkpoint is damaged) is one line on stderr and exit status 2,
+before anything compiles or is written. A NaN/inf loss, gradient or parameter stops training with
+one line and exit status 3; the last good checkpoint stays intact."""
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
 
+from pemjax.checkpoint import CheckpointError
 from pemjax.config import ALGOS, ConfigError, load_config, nest, parse_override
 
 
@@ -31,8 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="pemjax", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     t = sub.add_parser("train", help="train seeds in one compiled call and write runs/<time>_<env>_<algo>/")
-    t.add_argument("--env", default="spread", help="environment name (envs.registered())")
-    t.add_argument("--algo", default="pem_happo", help=f"one of {', '.join(ALGOS)}")
+    t.add_argument("--env", default=None, help="environment name (envs.registered()); default spread")
+    t.add_argument("--algo", default=None, help=f"one of {', '.join(ALGOS)}; default pem_happo")
     t.add_argument("--seeds", type=int, default=None, help="number of seeds trained at once (vmapped); default 1")
     t.add_argument("--seed", type=int, default=None, help="base random seed (default 0)")
     t.add_argument("--steps", type=_steps, default=None,
@@ -45,6 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.add_argument("--no-plot", action="store_true", help="skip curve.png")
     t.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    t.add_argument("--resume", default=None, metavar="RUN_DIR",
+                   help="continue a killed run from its newest checkpoint (its config.json is used; any "
+                        "other option given must agree with it)")
     r = sub.add_parser("render", help="render an episode of a trained policy (a run directory) to GIF/PNG")
     r.add_argument("run_dir", help="a runs/<time>_<env>_<algo>/ directory written by `train`")
     r.add_argument("--seed-index", type=int, default=0, help="which of the run's seeds (default 0)")
@@ -86,25 +92,72 @@ def _render(args) -> int:
     return 0
 
 
-def _train(args) -> int:
+def _overrides(args) -> dict:
+    """The config keys this command line sets explicitly (dotted), with their raw values."""
     flat = dict(parse_override(o) for o in args.overrides)
     for key, value in (("seeds", args.seeds), ("seed", args.seed), ("total_steps", args.steps)):
         if value is not None:
             flat[key] = value
     if args.discrete:
         flat["env_kwargs.continuous"] = False
-    cfg = load_config(args.env, args.algo, nest(flat))
+    return flat
+
+
+def _resume_config(args, flat: dict):
+    """The saved config of ``--resume RUN_DIR``; every explicitly given option must agree with it."""
+    import json
+
+    from pemjax.config import _apply, config_from_dict
+
+    run = Path(args.resume)
+    if not (run / "config.json").is_file():
+        raise ConfigError(f"resume: {run / 'config.json'} does not exist; pass a run directory written by "
+                          f"`pemjax train` (runs/<time>_<env>_<algo>/)")
+    try:
+        saved = config_from_dict(json.loads((run / "config.json").read_text()))
+    except (ValueError, TypeError) as e:
+        raise ConfigError(f"resume: {run / 'config.json'} is unreadable ({str(e).splitlines()[0]}); "
+                          f"the run cannot be resumed") from None
+    for key, given in (("env", args.env), ("algo", args.algo)):
+        if given is not None and given != getattr(saved, key):
+            raise ConfigError(f"resume: {key}={given!r} differs from the run's {key}={getattr(saved, key)!r}; "
+                              f"drop --{key} or start a new run")
+    wanted = _apply(saved, nest(flat)).to_dict()
+    have = saved.to_dict()
+    for key in flat:
+        a, b = have, wanted
+        for part in key.split("."):
+            a, b = (a or {}).get(part), (b or {}).get(part)
+        if a != b:
+            raise ConfigError(f"resume: {key}={b!r} differs from the run's {key}={a!r} ({run / 'config.json'}); "
+                              f"drop the option or start a new run")
+    return saved
+
+
+def _train(args) -> int:
+    flat = _overrides(args)
+    if args.resume:
+        cfg = _resume_config(args, flat)
+    else:
+        cfg = load_config(args.env or "spread", args.algo or "pem_happo", nest(flat))
     if args.print_config:
         print(cfg.to_json())
         return 0
-    from pemjax.runner import run_training
-    res = run_training(cfg, out_root=Path(args.out), progress=not args.no_progress, plot=not args.no_plot)
+    from pemjax.runner import NonFiniteError, run_training
+    try:
+        res = run_training(cfg, out_root=Path(args.out), progress=not args.no_progress, plot=not args.no_plot,
+                           resume=Path(args.resume) if args.resume else None)
+    except NonFiniteError as e:
+        print(f"pemjax: error: {e}", file=sys.stderr)
+        return 3
     s = res["summary"]
     seeds = f"{s['seeds']} seed" + ("s" if s["seeds"] != 1 else "")
     line = (f"done: {s['env']}/{s['algo']} {seeds} x {s['total_steps']:,} steps | "
             f"final eval team return {s['final_eval_return_mean']:.2f} ± {s['final_eval_return_ci95']:.2f} (95% CI)")
     if "final_eval_normalized_return_mean" in s:
         line += f" | normalized {s['final_eval_normalized_return_mean']:.3f}"
+    if s["resumed_from_iteration"]:
+        line += f" | resumed at iteration {s['resumed_from_iteration']}"
     line += (f" | {s['steps_per_second']:,.0f} env-steps/s, compile {s['compile_time_s']:.1f}s, "
              f"wall {s['wall_time_s']:.1f}s | {res['run_dir']}")
     print(line)
@@ -118,7 +171,7 @@ def main(argv=None) -> int:
             return _train(args)
         if args.command == "render":
             return _render(args)
-    except ConfigError as e:
+    except (ConfigError, CheckpointError) as e:
         print(f"pemjax: error: {e}", file=sys.stderr)
         return 2
     return 1

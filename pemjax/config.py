@@ -83,6 +83,14 @@ class Config:
     #: deterministic evaluation every this many iterations (and always at the end)
     eval_every: int = 10
     eval_episodes: int = 32
+    #: iterations per compiled chunk; the runner saves a checkpoint (whole TrainState, all seeds)
+    #: after each. A multiple of eval_every; 0 = the whole run in one chunk, no checkpoints;
+    #: None (default) = the multiple of eval_every nearest to 50
+    checkpoint_every: Optional[int] = None
+    #: fault injection for tests of the NaN guard: make the advantages NaN at this iteration
+    #: (1-based) for seed index fault_nan_seed. 0 = off (the default; nothing is traced)
+    fault_nan_iteration: int = 0
+    fault_nan_seed: int = 0
     pem: PEMConfig = field(default_factory=PEMConfig)
 
     # ---- derived ---------------------------------------------------------------------------
@@ -93,6 +101,13 @@ class Config:
     @property
     def num_iterations(self) -> int:
         return max(1, math.ceil(self.total_steps / self.batch_size))
+
+    @property
+    def chunk_iterations(self) -> int:
+        """Iterations per compiled chunk (0 = one chunk, no checkpoints); see ``checkpoint_every``."""
+        if self.checkpoint_every is None:
+            return self.eval_every * max(1, round(50 / self.eval_every))
+        return self.checkpoint_every
 
     @property
     def sequential(self) -> bool:
@@ -204,7 +219,7 @@ def _apply(base, overrides: Mapping[str, Any], prefix: str = ""):
                 changes[key] = tuple(_coerce(full, v, int) for v in value)
             except TypeError:
                 _fail(full, value, "expected a list of layer widths, e.g. [128, 128]")
-        elif key == "beta0" and value is None:
+        elif key in ("beta0", "checkpoint_every") and value is None:
             changes[key] = None
         else:
             changes[key] = _coerce(full, value, _field_type(f))
@@ -246,6 +261,13 @@ def validate(cfg: Config) -> Config:
         _fail("entropy_coef", cfg.entropy_coef, "must be a finite number >= 0")
     if not (cfg.value_loss_coef >= 0 and math.isfinite(cfg.value_loss_coef)):
         _fail("value_loss_coef", cfg.value_loss_coef, "must be a finite number >= 0")
+    if cfg.checkpoint_every is not None and (cfg.checkpoint_every < 0 or cfg.checkpoint_every % cfg.eval_every):
+        _fail("checkpoint_every", cfg.checkpoint_every,
+              f"must be 0 (no checkpoints) or a positive multiple of eval_every={cfg.eval_every}")
+    if cfg.fault_nan_iteration < 0:
+        _fail("fault_nan_iteration", cfg.fault_nan_iteration, "must be 0 (off) or an iteration >= 1")
+    if not 0 <= cfg.fault_nan_seed < cfg.seeds:
+        _fail("fault_nan_seed", cfg.fault_nan_seed, f"must be a seed index in [0, {cfg.seeds})")
     if cfg.num_iterations * cfg.batch_size >= 2**31:  # step counters are int32 on device
         _fail("total_steps", cfg.total_steps, "must stay below 2**31 env steps per seed (int32 counters)")
     if cfg.batch_size % cfg.num_minibatch:

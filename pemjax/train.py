@@ -9,7 +9,7 @@ Metrics leave the device only through the optional ``callback`` (``jax.debug.cal
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Dict, Optional
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import flax.struct
 import jax
@@ -37,6 +37,11 @@ class TrainState:
     obs: jax.Array
     key: jax.Array
     iteration: jax.Array
+
+
+def _count_nonfinite(tree) -> jax.Array:
+    """Number of NaN/inf entries in a pytree (the NaN guard reads it every iteration)."""
+    return sum(jnp.sum(~jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)).astype(jnp.int32)
 
 
 def make_env(cfg: Config):
@@ -87,7 +92,7 @@ class Trainer:
                           iteration=jnp.zeros((), jnp.int32))
 
     # ---- one training iteration ------------------------------------------------------------------
-    def iteration(self, ts: TrainState):
+    def iteration(self, ts: TrainState, seed_index=0):
         cfg, env = self.cfg, self.env
         key, k_roll, k_actor, k_critic = jax.random.split(ts.key, 4)
         env_state, obs, traj = rollout(env, self.actors, self.critic, ts.actor_params, ts.critic_params,
@@ -102,6 +107,9 @@ class Trainer:
         flat = lambda x: x.reshape((t_len * n_env,) + x.shape[2:])
         adv_f = flat(adv)
         adv_n = (adv_f - jnp.mean(adv_f)) / (jnp.std(adv_f) + 1e-5)   # once per iteration
+        if cfg.fault_nan_iteration:  # fault injection for the NaN guard's tests (static: off = no op)
+            hit = jnp.logical_and(ts.iteration + 1 == cfg.fault_nan_iteration, seed_index == cfg.fault_nan_seed)
+            adv_n = jnp.where(hit, jnp.nan, adv_n)
         update = self.actor_update.sequential if cfg.sequential else self.actor_update.simultaneous
         actor_params, actor_opt, pem_state, a_met = update(
             k_actor, ts.actor_params, ts.actor_opt, ts.pem, flat(traj.obs), flat(traj.action),
@@ -114,7 +122,8 @@ class Trainer:
                         critic_opt=critic_opt, pem=pem_state, vnorm=vnorm, env_state=env_state, obs=obs, key=key,
                         iteration=ts.iteration + 1)
         metrics = {**episode_stats(traj), **a_met, **c_met, "advantage_std": jnp.std(adv_f),
-                   "value_mean": jnp.mean(values), "iteration": ts.iteration,
+                   "value_mean": jnp.mean(values), "nonfinite_params": _count_nonfinite((actor_params, critic_params)),
+                   "iteration": ts.iteration,
                    "env_steps": ts.iteration * cfg.batch_size}
         return ts, metrics
 
@@ -151,6 +160,42 @@ class Trainer:
         return out
 
 
+def _run_blocks(tr: Trainer, callback, ts: TrainState, seed_index, every: int, n_blocks: int, rem: int):
+    """``n_blocks`` blocks of ``every`` iterations then one of ``rem`` (if > 0); every block ends with a
+    deterministic evaluation. Returns ``(ts, metrics [iters], eval [evals])``."""
+    cfg = tr.cfg
+
+    def one_iter(ts, _):
+        ts, met = tr.iteration(ts, seed_index)
+        if callback is not None:
+            jax.debug.callback(lambda i, m: callback("iter", i, m), seed_index, met)
+        return ts, met
+
+    def block(length):
+        def run(ts, _):
+            ts, met = jax.lax.scan(one_iter, ts, None, length)
+            k_eval, key = jax.random.split(ts.key)
+            ev = tr.evaluate(ts.actor_params, k_eval)
+            ev["eval_iteration"] = ts.iteration
+            ev["env_steps"] = ts.iteration * cfg.batch_size
+            if callback is not None:
+                jax.debug.callback(lambda i, m: callback("eval", i, m), seed_index, ev)
+            return ts.replace(key=key), (met, ev)
+        return run
+
+    parts = []
+    if n_blocks:
+        ts, (met, ev) = jax.lax.scan(block(every), ts, None, n_blocks)
+        met = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), met)
+        parts.append((met, ev))
+    if rem:
+        ts, (met_r, ev_r) = block(rem)(ts, None)
+        parts.append((met_r, jax.tree_util.tree_map(lambda b: b[None], ev_r)))
+    met = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *[m for m, _ in parts])
+    ev = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *[e for _, e in parts])
+    return ts, met, ev
+
+
 def make_train(cfg: Config, callback: Optional[Callable[[str, Any, Dict[str, Any]], None]] = None):
     """Build ``train(key, seed_index=0) -> {"state", "metrics", "eval"}`` (pure, jittable, vmappable).
 
@@ -167,33 +212,62 @@ def make_train(cfg: Config, callback: Optional[Callable[[str, Any, Dict[str, Any
     n_blocks, rem = divmod(n_iter, every)
 
     def train(key, seed_index=0):
-        ts = tr.init(key)
-
-        def one_iter(ts, _):
-            ts, met = tr.iteration(ts)
-            if callback is not None:
-                jax.debug.callback(lambda i, m: callback("iter", i, m), seed_index, met)
-            return ts, met
-
-        def block(length):
-            def run(ts, _):
-                ts, met = jax.lax.scan(one_iter, ts, None, length)
-                k_eval, key = jax.random.split(ts.key)
-                ev = tr.evaluate(ts.actor_params, k_eval)
-                ev["eval_iteration"] = ts.iteration
-                ev["env_steps"] = ts.iteration * cfg.batch_size
-                if callback is not None:
-                    jax.debug.callback(lambda i, m: callback("eval", i, m), seed_index, ev)
-                return ts.replace(key=key), (met, ev)
-            return run
-
-        ts, (met, ev) = jax.lax.scan(block(every), ts, None, n_blocks)
-        met = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), met)
-        if rem:
-            ts, (met_r, ev_r) = block(rem)(ts, None)
-            met = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), met, met_r)
-            ev = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), ev, ev_r)
+        ts, met, ev = _run_blocks(tr, callback, tr.init(key), seed_index, every, n_blocks, rem)
         return {"state": ts, "metrics": met, "eval": ev}
 
     train.trainer = tr
     return train
+
+
+def chunk_plan(cfg: Config, start: int = 0) -> List[Tuple[int, int]]:
+    """The chunks ``(n_blocks, rem)`` that take a run from iteration ``start`` to the end.
+
+    A chunk is ``cfg.chunk_iterations`` iterations (the whole run when 0): whole evaluation blocks, so
+    evaluations fall on the same iterations however the run is cut. Only the last chunk may be
+    shorter (one more compile). ``start`` must be a chunk boundary (a checkpoint's iteration)."""
+    n = cfg.num_iterations
+    every = min(cfg.eval_every, n)
+    size = cfg.chunk_iterations if 0 < cfg.chunk_iterations < n else n
+    size = max(every, size - size % every)
+    if start % every and start != n:
+        raise ValueError(f"iteration {start} is not a chunk boundary (eval_every={every})")
+    plan, it = [], start
+    while it < n:
+        length = min(size, n - it)
+        plan.append(divmod(length, every))
+        it += length
+    return plan
+
+
+class ChunkedTrain:
+    """The run as a sequence of compiled chunks over all seeds (``pemjax.runner`` checkpoints
+    between them). ``init(keys)`` builds the stacked ``TrainState``; ``chunk(ts, seed_ids, n_blocks,
+    rem)`` runs one chunk and returns ``(ts, metrics [S, iters], eval [S, evals])``. Each distinct
+    chunk shape compiles once and is reused."""
+
+    def __init__(self, cfg: Config, callback: Optional[Callable[[str, Any, Dict[str, Any]], None]] = None):
+        self.trainer = tr = Trainer(cfg)
+        self.cfg = tr.cfg
+        self.callback = callback
+        self.every = min(self.cfg.eval_every, self.cfg.num_iterations)
+        self.init = jax.jit(jax.vmap(tr.init))
+        self._compiled: Dict[Tuple[int, int], Any] = {}
+        self.compile_time_s = 0.0
+
+    def _fn(self, n_blocks: int, rem: int):
+        tr, cb, every = self.trainer, self.callback, self.every
+
+        def chunk(ts, seed_index):
+            return _run_blocks(tr, cb, ts, seed_index, every, n_blocks, rem)
+        return jax.vmap(chunk)
+
+    def compiled(self, ts, seed_ids, n_blocks: int, rem: int):
+        import time
+        if (n_blocks, rem) not in self._compiled:
+            t0 = time.perf_counter()
+            self._compiled[(n_blocks, rem)] = jax.jit(self._fn(n_blocks, rem)).lower(ts, seed_ids).compile()
+            self.compile_time_s += time.perf_counter() - t0
+        return self._compiled[(n_blocks, rem)]
+
+    def chunk(self, ts, seed_ids, n_blocks: int, rem: int):
+        return self.compiled(ts, seed_ids, n_blocks, rem)(ts, seed_ids)

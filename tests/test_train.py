@@ -83,6 +83,22 @@ def test_train_runs_deterministic_and_seeds_differ(algo, extra):
     (["--set", "hidden=0"], "hidden"),
     (["--set", "gamma=1.5"], "[0, 1]"),
     (["--steps", "3e9"], "2**31"),
+    (["--set", "checkpoint_every=3"], "multiple of eval_every=10"),
+    (["--set", "checkpoint_every=-10"], "multiple of eval_every"),
+    (["--set", "fault_nan_seed=5"], "seed index"),
+    (["--set", "use_huber=maybe"], "true or false"),
+    (["--set", "eval_episodes=0"], "positive"),
+    (["--set", "num_envs=0"], "positive"),
+    (["--set", "clip=1.5"], "(0, 1)"),
+    (["--set", "entropy_coef=-1"], ">= 0"),
+    (["--set", "reward_reduce=max"], "mean, sum"),
+    (["--set", "activation=gelu"], "relu, tanh"),
+    (["--set", "pem.beta0=2"], "[0, 1]"),
+    (["--set", "pem.coef=nan"], "finite"),
+    (["--set", "env_kwargs=5"], "table"),
+    (["--set", "hidden=abc"], "integer"),
+    (["--seed", "x"], "invalid int"),
+    (["--set", "noequals"], "key=value"),
 ])
 def test_cli_bad_input_one_line_exit_2_nothing_written(tmp_path, capsys, argv, needle):
     out = tmp_path / "runs"

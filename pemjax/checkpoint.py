@@ -1,0 +1,161 @@
+"""Checkpoints of a whole run (the stacked ``TrainState`` of every seed), written with orbax.
+
+Layout under ``RUN_DIR/checkpoints/``::
+
+    <iteration>/                  orbax composite checkpoint: state/ (TrainState), meta/ (JSON)
+    <iteration>.manifest.json     sha256 of every file of <iteration>/, written last
+
+orbax writes each checkpoint into a temporary directory and renames it when complete; the manifest
+is written after that (write-then-rename too), so a checkpoint *counts* only once its manifest
+exists: a crash at any moment leaves the previous checkpoint as the newest valid one. On restore
+the manifest is checked first, so a truncated or altered file is a one-line ``CheckpointError``
+naming the file, never a stack trace or silently wrong numbers.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Tuple
+
+import jax
+
+MANIFEST_FORMAT = 1
+KEEP = 2  # newest valid checkpoints kept; older ones are deleted after each save
+
+
+class CheckpointError(RuntimeError):
+    """An unreadable, corrupt or mismatched checkpoint; the message says which and what to do."""
+
+
+def _manifest_path(ckpt_dir: Path, iteration: int) -> Path:
+    return Path(ckpt_dir) / f"{iteration}.manifest.json"
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _hash_tree(root: Path) -> Dict[str, str]:
+    return {str(p.relative_to(root)): _sha256(p) for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _write_json_atomic(path: Path, obj: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=True)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def valid_iterations(ckpt_dir: Path) -> List[int]:
+    """Iterations that have a complete checkpoint (directory + manifest), ascending."""
+    ckpt_dir = Path(ckpt_dir)
+    if not ckpt_dir.is_dir():
+        return []
+    its = []
+    for m in ckpt_dir.glob("*.manifest.json"):
+        stem = m.name.removesuffix(".manifest.json")
+        if stem.isdigit() and (ckpt_dir / stem).is_dir():
+            its.append(int(stem))
+    return sorted(its)
+
+
+def latest(ckpt_dir: Path) -> Optional[int]:
+    its = valid_iterations(ckpt_dir)
+    return its[-1] if its else None
+
+
+def save(ckpt_dir: Path, iteration: int, state: Any, meta: Dict[str, Any]) -> Path:
+    """Save ``state`` (any pytree of arrays) and JSON ``meta`` as checkpoint ``iteration``; then
+    write its manifest and prune to the newest ``KEEP``. Returns the checkpoint directory."""
+    import orbax.checkpoint as ocp
+
+    ckpt_dir = Path(ckpt_dir).absolute()
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    path = ckpt_dir / str(iteration)
+    if path.exists():  # a leftover of a crash before its manifest was written: not a valid checkpoint
+        _manifest_path(ckpt_dir, iteration).unlink(missing_ok=True)
+        shutil.rmtree(path)
+    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
+        ckptr.save(path, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                                 meta=ocp.args.JsonSave({**meta, "iteration": int(iteration)})))
+    _write_json_atomic(_manifest_path(ckpt_dir, iteration),
+                       {"format": MANIFEST_FORMAT, "iteration": int(iteration), "files": _hash_tree(path)})
+    for old in valid_iterations(ckpt_dir)[:-KEEP]:
+        _manifest_path(ckpt_dir, old).unlink(missing_ok=True)
+        shutil.rmtree(ckpt_dir / str(old), ignore_errors=True)
+    return path
+
+
+def verify(ckpt_dir: Path, iteration: int) -> None:
+    """Raise ``CheckpointError`` unless every file listed in the manifest is present and intact."""
+    ckpt_dir = Path(ckpt_dir)
+    path, mpath = ckpt_dir / str(iteration), _manifest_path(ckpt_dir, iteration)
+    hint = _hint(ckpt_dir, iteration)
+    try:
+        manifest = json.loads(mpath.read_text())
+        files = manifest["files"]
+        assert manifest["format"] == MANIFEST_FORMAT and manifest["iteration"] == iteration and files
+    except (OSError, ValueError, KeyError, TypeError, AssertionError):
+        raise CheckpointError(f"checkpoint {path}: manifest {mpath.name} is missing or unreadable; {hint}") from None
+    for rel, digest in files.items():
+        f = path / rel
+        if not f.is_file():
+            raise CheckpointError(f"checkpoint {path} is incomplete: {rel} is missing; {hint}")
+        if _sha256(f) != digest:
+            raise CheckpointError(f"checkpoint {path} is corrupt: {rel} does not match its manifest "
+                                  f"(truncated or altered); {hint}")
+
+
+def _hint(ckpt_dir: Path, iteration: int) -> str:
+    older = [i for i in valid_iterations(ckpt_dir) if i < iteration]
+    if older:
+        return (f"delete {Path(ckpt_dir) / str(iteration)} and {_manifest_path(ckpt_dir, iteration).name} "
+                f"to resume from iteration {older[-1]}")
+    return "no older checkpoint exists; start a new run"
+
+
+def restore(ckpt_dir: Path, iteration: int, target: Any) -> Tuple[Any, Dict[str, Any]]:
+    """Restore checkpoint ``iteration`` into the structure, shapes, dtypes and shardings of
+    ``target`` (a pytree of ``jax.ShapeDtypeStruct``). Verifies the manifest first."""
+    import orbax.checkpoint as ocp
+
+    ckpt_dir = Path(ckpt_dir).absolute()
+    verify(ckpt_dir, iteration)
+    path = ckpt_dir / str(iteration)
+    try:
+        with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
+            out = ckptr.restore(path, args=ocp.args.Composite(state=ocp.args.StandardRestore(target),
+                                                              meta=ocp.args.JsonRestore()))
+    except Exception as e:  # orbax/tensorstore raise many types; all mean "this is not our state"
+        first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f"checkpoint {path} does not match this run's state ({first}); "
+                              f"{_hint(ckpt_dir, iteration)}") from None
+    bad = [jax.tree_util.keystr(k) for k, (a, b) in _zip_with_path(out.state, target)
+           if a.shape != b.shape or a.dtype != b.dtype]
+    if bad:
+        raise CheckpointError(f"checkpoint {path} does not match this run's state (shape/dtype of {bad[0]}); "
+                              f"{_hint(ckpt_dir, iteration)}")
+    return out.state, dict(out.meta)
+
+
+def _zip_with_path(a, b):
+    flat_a = jax.tree_util.tree_flatten_with_path(a)[0]
+    flat_b = jax.tree_util.tree_leaves(b)
+    return [(k, (x, y)) for (k, x), y in zip(flat_a, flat_b)]
+
+
+def abstract_like(tree: Any, sharding=None) -> Any:
+    """``jax.ShapeDtypeStruct`` leaves for ``tree`` (arrays or shape structs), with ``sharding``
+    (default: the first device) so orbax restores straight onto the devices the run uses."""
+    if sharding is None:
+        sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), tree)

@@ -1,0 +1,257 @@
+"""Runs that survive (issue 5): SIGKILL + resume is bitwise identical to an uninterrupted run,
+two processes give identical results, the NaN guard stops at the right iteration with the last
+good checkpoint intact, damaged run directories give one-line errors, writes are atomic.
+
+Training happens in subprocesses (a real SIGKILL needs its own process); one small config, whose
+chunks all have one shape, so each process compiles one chunk. The kill chain shares a persistent
+compilation cache; the two uninterrupted runs compile independently (separate caches)."""
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pemjax import checkpoint as ckpt
+from pemjax.cli import main as cli_main
+from pemjax.runner import MetricsLog, atomic_write
+
+ROOT = Path(__file__).resolve().parents[1]
+# happo: the sequential update draws a fresh agent permutation per iteration from the carried key,
+# so resuming must restore the key exactly. 6 iterations = 3 chunks of 2 (one eval block each).
+SMALL = {"num_envs": 4, "rollout_len": 10, "eval_every": 2, "eval_episodes": 2, "hidden": [16],
+         "ppo_epoch": 2, "num_minibatch": 2, "critic_epoch": 1, "checkpoint_every": 2}
+ARGS = ["train", "--env", "spread", "--algo", "pem_happo", "--seeds", "2", "--steps", "240", "--no-progress",
+        "--no-plot", *[f"--set={k}={json.dumps(v)}" for k, v in SMALL.items()]]
+
+
+def _train(out: Path, cache: Path, *extra, kill: str = "", resume: Path = None):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(cache),
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+    env.pop("PEMJAX_TEST_KILL", None)
+    if kill:
+        env["PEMJAX_TEST_KILL"] = kill
+    argv = ARGS + ["--out", str(out)] + list(extra) + (["--resume", str(resume)] if resume else [])
+    return subprocess.run([sys.executable, "-m", "pemjax", *argv], capture_output=True, text=True, env=env,
+                          cwd=ROOT, timeout=900)
+
+
+def _only_run(root: Path) -> Path:
+    (run,) = [p for p in root.iterdir() if p.is_dir()]
+    return run
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("reliability")
+    out = {}
+    for name in ("a", "b"):   # two independent processes, separate compilation caches
+        p = _train(tmp / name, tmp / f"cache_{name}")
+        assert p.returncode == 0, p.stderr[-3000:]
+        out[name] = _only_run(tmp / name)
+    # the kill chain: die after chunk 2's metrics but before its checkpoint; resume and die right
+    # after the resumed process's first checkpoint; resume to the end
+    k = tmp / "k"
+    p = _train(k, tmp / "cache_a", kill="metrics:2")
+    assert p.returncode == -signal.SIGKILL, (p.returncode, p.stderr[-3000:])
+    run = _only_run(k)
+    out["after_kill_1"] = {"checkpoints": ckpt.valid_iterations(run / "checkpoints"),
+                           "metric_iters": sorted({json.loads(l)["iteration"] for l in
+                                                   (run / "metrics.jsonl").read_text().splitlines()})}
+    shutil.copytree(run, tmp / "snapshot")     # a killed run directory for the damage tests
+    out["snapshot"] = tmp / "snapshot"
+    p = _train(k, tmp / "cache_a", kill="checkpoint:1", resume=run)
+    assert p.returncode == -signal.SIGKILL, (p.returncode, p.stderr[-3000:])
+    out["after_kill_2"] = ckpt.valid_iterations(run / "checkpoints")
+    p = _train(k, tmp / "cache_a", resume=run)
+    assert p.returncode == 0, p.stderr[-3000:]
+    out["resume_line"] = p.stdout.strip().splitlines()[-1]
+    out["k"] = run
+    return out
+
+
+def test_killed_twice_and_resumed_is_bitwise_identical(runs):
+    # the first kill left metrics of iterations 1-4 but only the iteration-2 checkpoint
+    assert runs["after_kill_1"] == {"checkpoints": [2], "metric_iters": [1, 2, 3, 4]}
+    assert runs["after_kill_2"] == [2, 4]
+    assert "resumed at iteration 4" in runs["resume_line"], runs["resume_line"]
+    a, k = runs["a"], runs["k"]
+    assert (a / "params.msgpack").read_bytes() == (k / "params.msgpack").read_bytes()
+    # metrics: every (iteration, seed) exactly once, same values as the uninterrupted run
+    rows = [json.loads(l) for l in (k / "metrics.jsonl").read_text().splitlines()]
+    assert sorted((r["iteration"], r["seed"]) for r in rows) == [(i, s) for i in range(1, 7) for s in (0, 1)]
+    assert (a / "metrics.jsonl").read_bytes() == (k / "metrics.jsonl").read_bytes()
+    sa, sk = (json.loads((d / "summary.json").read_text()) for d in (a, k))
+    assert sa["final_eval_return_per_seed"] == sk["final_eval_return_per_seed"]
+    assert sk["resumed_from_iteration"] == 4 and sa["resumed_from_iteration"] == 0
+    # checkpoints: the newest KEEP, each verifiable; the last holds the final state
+    assert ckpt.valid_iterations(k / "checkpoints") == [4, 6]
+    ckpt.verify(k / "checkpoints", 6)
+
+
+def test_two_processes_identical(runs):
+    a, b = runs["a"], runs["b"]
+    assert (a / "params.msgpack").read_bytes() == (b / "params.msgpack").read_bytes()
+    assert (a / "metrics.jsonl").read_bytes() == (b / "metrics.jsonl").read_bytes()
+    for f in ("config.json",):
+        assert (a / f).read_text() == (b / f).read_text()
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _cli_error(argv, capsys) -> str:
+    rc = cli_main(argv)
+    assert rc == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    return err
+
+
+def _largest_file(d: Path) -> Path:
+    return max((p for p in d.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+
+
+@pytest.mark.parametrize("damage,needle", [
+    ("truncate", "corrupt"),
+    ("flip", "corrupt"),
+    ("delete_file", "incomplete"),
+    ("manifest", "manifest"),
+    ("metrics_torn", "unreadable"),
+    ("metrics_short", "does not hold every"),
+])
+def test_damaged_run_directory_one_line_error_nothing_changed(runs, tmp_path, capsys, damage, needle):
+    run = _copy(runs["snapshot"], tmp_path / "run")
+    c = run / "checkpoints"
+    if damage == "truncate":
+        f = _largest_file(c / "2")
+        f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    elif damage == "flip":
+        f = _largest_file(c / "2")
+        data = bytearray(f.read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        f.write_bytes(bytes(data))
+    elif damage == "delete_file":
+        _largest_file(c / "2").unlink()
+    elif damage == "manifest":
+        (c / "2.manifest.json").write_text("{not json")
+    elif damage == "metrics_torn":   # what a non-atomic append could leave: half a line
+        with open(run / "metrics.jsonl", "a") as fh:
+            fh.write('{"iteration": 5, "se')
+    elif damage == "metrics_short":
+        lines = (run / "metrics.jsonl").read_text().splitlines(keepends=True)
+        (run / "metrics.jsonl").write_text("".join(lines[:1]))
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    err = _cli_error(["train", "--resume", str(run), "--no-progress"], capsys)
+    assert needle in err, err
+    after = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    assert before == after   # nothing rewritten, nothing created
+
+
+@pytest.mark.parametrize("extra,needle", [
+    (["--steps", "400"], "total_steps=400 differs"),
+    (["--algo", "happo"], "algo='happo' differs"),
+    (["--env", "reference"], "env='reference' differs"),
+    (["--set", "pem.beta=0.5"], "pem.beta=0.5 differs"),
+    (["--seeds", "3"], "seeds=3 differs"),
+])
+def test_resume_with_different_config_refused(runs, tmp_path, capsys, extra, needle):
+    run = _copy(runs["snapshot"], tmp_path / "run")
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    err = _cli_error(["train", "--resume", str(run), "--no-progress", *extra], capsys)
+    assert needle in err, err
+    assert before == {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+
+
+def test_resume_agreeing_options_are_accepted_and_missing_dir_refused(runs, tmp_path, capsys):
+    run = _copy(runs["snapshot"], tmp_path / "run")
+    rc = cli_main(["train", "--resume", str(run), "--steps", "240", "--seeds", "2", "--print-config"])
+    assert rc == 0 and json.loads(capsys.readouterr().out)["total_steps"] == 240
+    err = _cli_error(["train", "--resume", str(tmp_path / "nope"), "--no-progress"], capsys)
+    assert "does not exist" in err and not (tmp_path / "nope").exists()
+
+
+def test_nan_guard_stops_at_injected_iteration_last_checkpoint_intact(tmp_path, capsys):
+    # NaN advantages at iteration 3 for seed 1: losses and gradients become NaN in chunk 2
+    argv = ARGS + [
+        "--set", "fault_nan_iteration=3", "--set", "fault_nan_seed=1", "--out", str(tmp_path)]
+    rc = cli_main(argv)
+    err = capsys.readouterr().err.strip()
+    assert rc == 3, err
+    assert len(err.splitlines()) == 1 and "non-finite actor_objective at iteration 3, seed 1" in err, err
+    run = _only_run(tmp_path)
+    assert ckpt.valid_iterations(run / "checkpoints") == [2]
+    assert str(run / "checkpoints" / "2") in err
+    rows = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+    assert sorted((r["iteration"], r["seed"]) for r in rows) == [(i, s) for i in (1, 2) for s in (0, 1)]
+    assert not (run / "summary.json").exists() and not (run / "params.msgpack").exists()
+    # the last good checkpoint loads, holds iteration 2 and finite parameters
+    import jax
+
+    from pemjax.config import config_from_dict
+    from pemjax.train import ChunkedTrain
+    cfg = config_from_dict(json.loads((run / "config.json").read_text()))
+    ch = ChunkedTrain(cfg)
+    target = ckpt.abstract_like(jax.eval_shape(ch.init, jax.random.split(jax.random.PRNGKey(0), 2)))
+    ts, meta = ckpt.restore(run / "checkpoints", 2, target)
+    assert meta["iteration"] == 2 and np.asarray(ts.iteration).tolist() == [2, 2]
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(ts.actor_params))
+
+
+def test_atomic_write_crash_leaves_old_file(tmp_path, monkeypatch):
+    f = tmp_path / "summary.json"
+    atomic_write(f, "old")
+
+    def crash(*a, **k):
+        raise OSError("simulated crash before rename")
+    monkeypatch.setattr(os, "replace", crash)
+    with pytest.raises(OSError):
+        atomic_write(f, "new" * 1000)
+    assert f.read_text() == "old"
+
+
+def test_metrics_append_crash_leaves_old_file(tmp_path, monkeypatch):
+    from pemjax.config import load_config
+    cfg = load_config("spread", "happo", {**SMALL, "seeds": 1, "total_steps": 80})
+    log = MetricsLog(tmp_path / "metrics.jsonl", cfg)
+    met = {"iteration": np.array([[1, 2]]), "critic_loss": np.array([[0.5, 0.25]])}
+    ev = {"eval_iteration": np.array([[2]]), "eval_return": np.array([[-50.0]]), "env_steps": np.array([[80]])}
+    log.append(met, ev)
+    old = (tmp_path / "metrics.jsonl").read_bytes()
+    assert len(old.splitlines()) == 2
+    monkeypatch.setattr(os, "replace", lambda *a, **k: (_ for _ in ()).throw(OSError("crash")))
+    with pytest.raises(OSError):
+        log.append({"iteration": np.array([[3, 4]]), "critic_loss": np.array([[0.1, 0.1]])},
+                   {"eval_iteration": np.array([[4]]), "eval_return": np.array([[-40.0]]),
+                    "env_steps": np.array([[160]])})
+    assert (tmp_path / "metrics.jsonl").read_bytes() == old
+
+
+def test_checkpoint_crash_before_manifest_keeps_previous(tmp_path, monkeypatch):
+    import jax.numpy as jnp
+    state = {"w": jnp.arange(6.0).reshape(2, 3), "k": jnp.zeros((2,), jnp.uint32)}
+    ckpt.save(tmp_path, 2, state, {"note": "first"})
+    real = ckpt._write_json_atomic
+    monkeypatch.setattr(ckpt, "_write_json_atomic", lambda *a, **k: (_ for _ in ()).throw(OSError("crash")))
+    with pytest.raises(OSError):
+        ckpt.save(tmp_path, 4, {"w": state["w"] + 1, "k": state["k"]}, {})
+    assert (tmp_path / "4").is_dir() and ckpt.latest(tmp_path) == 2   # no manifest: does not count
+    got, meta = ckpt.restore(tmp_path, 2, ckpt.abstract_like(state))
+    np.testing.assert_array_equal(np.asarray(got["w"]), np.asarray(state["w"]))
+    assert meta == {"note": "first", "iteration": 2}
+    monkeypatch.setattr(ckpt, "_write_json_atomic", real)
+    ckpt.save(tmp_path, 4, {"w": state["w"] + 1, "k": state["k"]}, {})   # the leftover is replaced
+    assert ckpt.valid_iterations(tmp_path) == [2, 4]
+    got, _ = ckpt.restore(tmp_path, 4, ckpt.abstract_like(state))
+    np.testing.assert_array_equal(np.asarray(got["w"]), np.asarray(state["w"]) + 1)
+    ckpt.save(tmp_path, 6, state, {})
+    assert ckpt.valid_iterations(tmp_path) == [4, 6] and not (tmp_path / "2").exists()
+    # a checkpoint of another run's shapes is refused with a one-line error
+    with pytest.raises(ckpt.CheckpointError, match="does not match"):
+        ckpt.restore(tmp_path, 6, ckpt.abstract_like({"w": jnp.zeros((3, 3)), "k": state["k"]}))
