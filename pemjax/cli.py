@@ -158,8 +158,8 @@ def _train(args) -> int:
         line += f" | normalized {s['final_eval_normalized_return_mean']:.3f}"
     if s["resumed_from_iteration"]:
         line += f" | resumed at iteration {s['resumed_from_iteration']}"
-    line += (f" | {s['steps_per_second']:,.0f} env-steps/s, compile {s['compile_time_s']:.1f}s, "
-             f"wall {s['wall_time_s']:.1f}s | {res['run_dir']}")
+    sps = "no steps left to run" if s["steps_per_second"] is None else f"{s['steps_per_second']:,.0f} env-steps/s"
+    line += f" | {sps}, compile {s['compile_time_s']:.1f}s, wall {s['wall_time_s']:.1f}s | {res['run_dir']}"
     print(line)
     return 0
 

@@ -339,7 +339,8 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
         "final_eval_return_ci95": float(mean_ci95(final)[1]),
         "final_eval_return_per_seed": [float(v) for v in final],
         "wall_time_s": time.perf_counter() - t_start, "compile_time_s": compile_s, "run_time_s": run_s,
-        "steps_per_second": n_done * cfg.batch_size * cfg.seeds / run_s if run_s > 0 else float("nan"),
+        # None when a resumed run had nothing left to do
+        "steps_per_second": n_done * cfg.batch_size * cfg.seeds / run_s if run_s > 0 else None,
         "resumed_from_iteration": start, "chunks": len(plan),
         "devices": jax.device_count(), "platform": jax.default_backend(),
     }

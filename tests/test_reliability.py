@@ -255,3 +255,12 @@ def test_checkpoint_crash_before_manifest_keeps_previous(tmp_path, monkeypatch):
     # a checkpoint of another run's shapes is refused with a one-line error
     with pytest.raises(ckpt.CheckpointError, match="does not match"):
         ckpt.restore(tmp_path, 6, ckpt.abstract_like({"w": jnp.zeros((3, 3)), "k": state["k"]}))
+
+
+def test_resuming_a_finished_run_changes_nothing(runs, tmp_path, capsys):
+    run = _copy(runs["k"], tmp_path / "done")
+    params = (run / "params.msgpack").read_bytes()
+    metrics = (run / "metrics.jsonl").read_bytes()
+    assert cli_main(["train", "--resume", str(run), "--no-progress", "--no-plot"]) == 0
+    assert "no steps left to run" in capsys.readouterr().out.strip().splitlines()[-1]
+    assert (run / "params.msgpack").read_bytes() == params and (run / "metrics.jsonl").read_bytes() == metrics
