@@ -50,3 +50,7 @@ register("reference", "envs.mpe.reference:SimpleReference")
 register("sar", "envs.sar:SearchAndRescue", continuous=True)
 register("sar_discrete", "envs.sar:SearchAndRescue", continuous=False)
 register("sar_swarm", "envs.sar:sar_swarm")
+# multi-agent MuJoCo on brax (optional extra: pip install -e '.[brax]'); the module imports brax lazily
+for _task in ("halfcheetah_6x1", "halfcheetah_2x3", "ant_4x2", "walker2d_2x3", "hopper_3x1", "humanoid_9|8"):
+    register(_task, "envs.mamujoco:MaMuJoCo", task=_task)
+del _task
