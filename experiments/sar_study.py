@@ -1,0 +1,235 @@
+"""SAR study: PEM+MAPPO, MAPPO, HAPPO and PEM+HAPPO on sar and sar_discrete, beside the scripted
+and random policies.
+
+For every (env, algo) one ``pemjax.runner.run_training`` call trains all seeds at once (outputs
+under ``runs/sar_study/<time>_<env>_<algo>/``), with the env's defaults from
+``pemjax/configs/<env>.toml`` and only the budget changed. The scripted and random policies are
+evaluated in this script too (``envs.sar.baselines.evaluate``, 256 episodes each). Then: a table of
+the final deterministic evaluation normalized return (rescued / victims; mean ± 95% CI over
+seeds) beside both baselines and the goal, ``sar_study.json`` and ``sar_study.png``
+(normalized-return curves, mean ± 95% CI, one panel per env, baselines as horizontal lines).
+
+Goal (issue 4): trained PEM+HAPPO >= 0.8 normalized return on sar and above the scripted policy.
+
+    python experiments/sar_study.py [--steps 8e5] [--seeds 4] [--envs sar,sar_discrete]
+        [--algos pem_mappo,mappo,happo,pem_happo] [--out experiments/results] [--runs runs/sar_study]
+        [--baseline-episodes 256] [--no-progress]
+
+The default budget (8e5 steps per seed, 8 runs x 4 seeds) takes about 25 minutes on the 2-core
+development CPU with nothing else running; see docs/SAR.md for the measurements.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, Dict, List, Sequence
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # run as a script from anywhere, ahead of any stale install
+
+if __name__ == "__main__" and "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
+    # the same guard as experiments/learning_check.py (set before jax creates its CPU client)
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+
+import numpy as np  # noqa: E402
+
+from pemjax.cliutil import comma_list  # noqa: E402
+from pemjax.config import ALGOS, ConfigError, load_config  # noqa: E402
+from pemjax.stats import mean_ci95  # noqa: E402
+
+ENVS = ("sar", "sar_discrete")
+DEFAULT_ALGOS = ("pem_mappo", "mappo", "happo", "pem_happo")
+DEFAULT_STEPS = "8e5"
+#: the goal: PEM+HAPPO's final normalized return on sar, mean over seeds
+GOAL_ENV, GOAL_ALGO, GOAL_MIN = "sar", "pem_happo", 0.8
+ALGO_LABEL = {"happo": "HAPPO", "pem_happo": "PEM+HAPPO", "mappo": "MAPPO", "pem_mappo": "PEM+MAPPO",
+              "haa2c": "HAA2C", "pem_haa2c": "PEM+HAA2C"}
+
+
+def _fail(msg: str) -> None:
+    print(f"sar_study: error: {msg}", file=sys.stderr)
+    sys.exit(2)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2
+        _fail(f"{message} (see --help)")
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = _Parser(description=__doc__.splitlines()[0])
+    p.add_argument("--steps", default=DEFAULT_STEPS, help=f"environment steps per seed (default {DEFAULT_STEPS})")
+    p.add_argument("--seeds", type=int, default=4, help="seeds per (env, algo), trained at once (default 4)")
+    p.add_argument("--envs", default=",".join(ENVS), help="comma-separated, from: " + ", ".join(ENVS))
+    p.add_argument("--algos", default=",".join(DEFAULT_ALGOS), help="comma-separated, from: " + ", ".join(ALGOS))
+    p.add_argument("--out", default=str(ROOT / "experiments" / "results"),
+                   help="directory for sar_study.json / .png (default experiments/results)")
+    p.add_argument("--runs", default=str(ROOT / "runs" / "sar_study"),
+                   help="root of the per-run output directories (default runs/sar_study)")
+    p.add_argument("--baseline-episodes", type=int, default=256,
+                   help="episodes per baseline policy (default 256)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    a = p.parse_args(argv)
+    try:
+        steps = float(a.steps)
+    except ValueError:
+        _fail(f"--steps {a.steps!r} is not a number (e.g. 8e5)")
+    if not (steps >= 1 and steps.is_integer()):
+        _fail(f"--steps {a.steps!r} must be a whole number of env steps >= 1")
+    a.steps = int(steps)
+    if a.seeds < 1:
+        _fail(f"--seeds {a.seeds} must be a positive integer")
+    if a.baseline_episodes < 2:
+        _fail(f"--baseline-episodes {a.baseline_episodes} must be >= 2 (for a CI)")
+    a.envs = comma_list(a.envs, "--envs", ENVS, _fail)
+    a.algos = comma_list(a.algos, "--algos", ALGOS, _fail)
+    try:  # every config is valid before anything compiles
+        a.configs = {(e, al): config_for(e, al, a.steps, a.seeds) for e in a.envs for al in a.algos}
+    except ConfigError as e:
+        _fail(str(e))
+    return a
+
+
+def config_for(env: str, algo: str, steps: int, seeds: int):
+    # everything else comes from pemjax/configs/<env>.toml (sar_discrete extends sar)
+    return load_config(env, algo, {"total_steps": steps, "seeds": seeds})
+
+
+def baselines(env_name: str, episodes: int, seed: int = 0) -> Dict[str, Dict[str, float]]:
+    """Scripted and uniform-random policies' normalized return (mean, 95% CI half-width)."""
+    import jax
+
+    import envs
+    from envs.sar.baselines import evaluate
+    from envs.sar.scripted import scripted_policy
+
+    env = envs.make(env_name)
+    policies = {"scripted": scripted_policy(env), "random": lambda k, obs: env.sample_actions(k)}
+    out = {}
+    for name, pol in policies.items():
+        r = evaluate(env, pol, jax.random.PRNGKey(seed), episodes)
+        mean, ci = mean_ci95(r["normalized_return"])
+        out[name] = {"mean": float(mean), "ci95": float(ci), "episodes": episodes}
+    return out
+
+
+def goal_verdict(mean: float, scripted: float) -> str:
+    if mean >= GOAL_MIN and mean > scripted:
+        return "met"
+    misses = []
+    if mean < GOAL_MIN:
+        misses.append(f"{GOAL_MIN - mean:.3f} below {GOAL_MIN}")
+    if mean <= scripted:
+        misses.append(f"{scripted - mean:.3f} below scripted")
+    return "missed (" + ", ".join(misses) + ")"
+
+
+def results_table(rows: Sequence[Dict[str, Any]], base: Dict[str, Dict[str, Dict[str, float]]]) -> str:
+    lines = ["| env | algo | steps/seed | seeds | final eval normalized return (mean ± 95% CI) | scripted | random "
+             "| goal | wall s |",
+             "|---|---|---:|---:|---|---|---|---|---:|"]
+    for r in rows:
+        b = base[r["env"]]
+        goal = goal_verdict(r["final_mean"], b["scripted"]["mean"]) if r["goal_applies"] else "—"
+        lines.append(f"| {r['env']} | {ALGO_LABEL.get(r['algo'], r['algo'])} | {r['steps_per_seed']:,} | "
+                     f"{r['seeds']} | {r['final_mean']:.3f} ± {r['final_ci95']:.3f} | "
+                     f"{b['scripted']['mean']:.3f} ± {b['scripted']['ci95']:.3f} | "
+                     f"{b['random']['mean']:.3f} ± {b['random']['ci95']:.3f} | {goal} | {r['wall_s']:.0f} |")
+    return "\n".join(lines)
+
+
+def plot_curves(rows: Sequence[Dict[str, Any]], base: Dict[str, Dict[str, Dict[str, float]]], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    env_names = list(dict.fromkeys(r["env"] for r in rows))
+    fig, axes = plt.subplots(1, len(env_names), figsize=(5.5 * len(env_names), 4), dpi=110, squeeze=False)
+    for ax, env in zip(axes[0], env_names):
+        for r in (r for r in rows if r["env"] == env):
+            x = np.asarray(r["curve_env_steps"])
+            mean, ci = mean_ci95(np.asarray(r["curve_eval_normalized_return"]), axis=0)  # [seeds, evals]
+            label = f"{ALGO_LABEL.get(r['algo'], r['algo'])} ({r['seeds']} seeds)"
+            line, = ax.plot(x, mean, lw=2, marker="o", ms=3, label=label)  # markers: visible with one eval
+            ax.fill_between(x, mean - ci, mean + ci, color=line.get_color(), alpha=0.2)
+        for name, style in (("scripted", "--"), ("random", ":")):
+            ax.axhline(base[env][name]["mean"], color="k", ls=style, lw=1,
+                       label=f"{name} {base[env][name]['mean']:.3f}")
+        if env == GOAL_ENV:
+            ax.axhline(GOAL_MIN, color="tab:red", ls="-.", lw=1, label=f"goal {GOAL_MIN:g}")
+        ax.set_title(f"{env}, mean ± 95% CI over seeds")
+        ax.set_xlabel("environment steps per seed")
+        ax.set_ylabel("eval normalized return (rescued / victims)")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="center right", fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def run_one(cfg, runs_root: Path, progress: bool) -> Dict[str, Any]:
+    from pemjax.runner import run_training
+
+    t0 = time.perf_counter()
+    res = run_training(cfg, out_root=runs_root, progress=progress, plot=True)
+    wall = time.perf_counter() - t0
+    s, ev = res["summary"], res["output"]["eval"]
+    curve = np.asarray(ev["eval_normalized_return"])  # [seeds, evals]
+    mean, ci = mean_ci95(curve[:, -1])
+    return {"env": cfg.env, "algo": cfg.algo, "seeds": cfg.seeds, "steps_per_seed": s["total_steps"],
+            "final_mean": float(mean), "final_ci95": float(ci), "final_per_seed": [float(v) for v in curve[:, -1]],
+            "final_eval_team_return_mean": s["final_eval_return_mean"],
+            "goal_applies": cfg.env == GOAL_ENV and cfg.algo == GOAL_ALGO,
+            "wall_s": wall, "compile_s": s["compile_time_s"], "steps_per_second": s["steps_per_second"],
+            "run_dir": str(res["run_dir"]),
+            "curve_env_steps": [int(v) for v in np.asarray(ev["env_steps"])[0]],
+            "curve_eval_normalized_return": curve.tolist()}
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    out_dir, runs_root = Path(a.out), Path(a.runs)
+    base = {}
+    for env in a.envs:
+        base[env] = baselines(env, a.baseline_episodes)
+        print(f"== {env} baselines ({a.baseline_episodes} episodes): "
+              + ", ".join(f"{k} {v['mean']:.3f} ± {v['ci95']:.3f}" for k, v in base[env].items()), flush=True)
+    rows = []
+    for (env, algo), cfg in a.configs.items():
+        print(f"== {env} / {ALGO_LABEL.get(algo, algo)}: {cfg.seeds} seeds x {cfg.num_iterations * cfg.batch_size:,} "
+              f"steps", flush=True)
+        rows.append(run_one(cfg, runs_root, progress=not a.no_progress))
+    print()
+    print(results_table(rows, base))
+    goal = next((r for r in rows if r["goal_applies"]), None)
+    if goal is not None:
+        verdict = goal_verdict(goal["final_mean"], base[GOAL_ENV]["scripted"]["mean"])
+        print(f"goal (PEM+HAPPO on sar >= {GOAL_MIN:g} and above scripted): {verdict}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    result = {"goal": {"env": GOAL_ENV, "algo": GOAL_ALGO, "min_normalized_return": GOAL_MIN,
+                       "above_scripted": True,
+                       "verdict": None if goal is None else goal_verdict(goal["final_mean"],
+                                                                         base[GOAL_ENV]["scripted"]["mean"])},
+              "args": {"steps": a.steps, "seeds": a.seeds, "envs": a.envs, "algos": a.algos,
+                       "baseline_episodes": a.baseline_episodes},
+              "xla_flags": os.environ.get("XLA_FLAGS", ""),
+              "config_note": "per-env defaults from pemjax/configs/<env>.toml; only total_steps and seeds set here",
+              "baselines": base, "runs": rows}
+    tmp = out_dir / ".sar_study.json.tmp"
+    tmp.write_text(json.dumps(result, indent=2))
+    os.replace(tmp, out_dir / "sar_study.json")
+    plot_curves(rows, base, out_dir / "sar_study.png")
+    print(f"wrote {out_dir / 'sar_study.json'} and {out_dir / 'sar_study.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
