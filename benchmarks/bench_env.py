@@ -12,7 +12,13 @@ Peers, measured in the same run on the same machine, for envs that have one:
   project's venv); skipped with a note otherwise.
 - mpe2's ``simple_spread_v3`` ``parallel_env``: a plain Python loop, one env, a few episodes.
 
-    python benchmarks/bench_env.py [--envs spread,sar] [--sizes 1,64,1024,4096] [--steps 200] [--quick]
+    python benchmarks/bench_env.py [--envs spread,sar,sar_swarm] [--sizes 1,64,256,1024,4096] [--steps 200]
+        [--actions discrete|continuous] [--quick]
+
+The defaults (what ``make bench-env`` runs) cover spread with its peers and the swarm
+search-and-rescue envs ``sar`` (4 UAVs) and ``sar_swarm`` (16 UAVs, the scaling case), which have
+no peer; ``--actions`` picks their action space too (``sar`` with discrete actions is
+``sar_discrete``). 256 is among the sizes because issue 4 asks for SAR at 1, 256 and 4096 envs.
 
 Writes ``bench_results/bench_env.json``. This file imports only jax/numpy at module level so the
 JaxMARL interpreter can run its peer half (``--peer-jaxmarl``) without pemjax's dependencies.
@@ -35,7 +41,9 @@ import jax.numpy as jnp
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_SIZES = (1, 64, 1024, 4096)
+DEFAULT_SIZES = (1, 64, 256, 1024, 4096)
+#: what ``make bench-env`` measures: spread (with peers) and both SAR presets (no peer)
+DEFAULT_ENVS = ("spread", "sar", "sar_swarm")
 #: our registry name -> names of the same task in the peer libraries
 PEERS = {"spread": {"jaxmarl": "MPE_simple_spread_v3", "mpe2": "simple_spread_v3"}}
 
@@ -166,8 +174,10 @@ def machine() -> Dict[str, Any]:
 
 def main(argv: Optional[List[str]] = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--envs", default="spread", help="comma-separated registry names, e.g. spread,sar")
-    p.add_argument("--sizes", default=None, help="comma-separated numbers of vmapped envs (default 1,64,1024,4096)")
+    p.add_argument("--envs", default=",".join(DEFAULT_ENVS),
+                   help=f"comma-separated registry names (default {','.join(DEFAULT_ENVS)})")
+    p.add_argument("--sizes", default=None, help="comma-separated numbers of vmapped envs "
+                   f"(default {','.join(map(str, DEFAULT_SIZES))})")
     p.add_argument("--steps", type=int, default=None, help="scan length T per call (default 200, quick 50)")
     p.add_argument("--reps", type=int, default=None, help="timed calls per size (default 5, quick 2)")
     p.add_argument("--actions", choices=("discrete", "continuous"), default="discrete",
