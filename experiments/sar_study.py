@@ -168,11 +168,8 @@ def plot_curves(rows: Sequence[Dict[str, Any]], base: Dict[str, Dict[str, Dict[s
         ax.grid(alpha=0.3)
         ax.legend(loc="center right", fontsize=7)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    os.replace(tmp, path)
+    from pemjax.runner import save_figure
+    save_figure(fig, path)
 
 
 def run_one(cfg, runs_root: Path, progress: bool) -> Dict[str, Any]:

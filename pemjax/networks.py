@@ -54,6 +54,8 @@ class MaskedLayerNorm(nn.Module):
 
     @nn.compact
     def __call__(self, x, mask):
+        # select, not multiply: inf/NaN/huge padding times 0 would still poison the statistics
+        x = jnp.where(mask, x, 0.0)
         m = mask.astype(x.dtype)
         n = jnp.maximum(jnp.sum(m, axis=-1, keepdims=True), 1.0)
         mu = jnp.sum(x * m, axis=-1, keepdims=True) / n

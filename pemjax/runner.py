@@ -26,6 +26,17 @@ from pemjax.config import Config
 from pemjax.stats import mean_ci95
 
 
+def save_figure(fig, path: Path) -> None:
+    """Save a matplotlib figure atomically (temp + rename) and close it."""
+    import matplotlib.pyplot as plt
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
 def atomic_write(path: Path, data: bytes | str) -> None:
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
@@ -207,15 +218,6 @@ def _num(v):
     return np.nan if v is None else v
 
 
-def eval_iterations(cfg: Config):
-    n = cfg.num_iterations
-    every = min(cfg.eval_every, n)
-    its = list(range(every, n - n % every + 1, every))
-    if n % every:
-        its.append(n)
-    return its
-
-
 def _seed_sharding(cfg: Config):
     n_dev = jax.device_count()
     if n_dev > 1 and cfg.seeds % n_dev == 0:
@@ -267,9 +269,8 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
         start = ckpt.latest(ckpt_dir) or 0
         if start:
             ckpt.verify(ckpt_dir, start)   # before anything is rewritten
-    bar: Optional[Progress] = None
-    holder: Dict[str, Any] = {}
-    callback = (lambda kind, seed, m: holder["bar"](kind, seed, m)) if progress else None
+    bar: Optional[Progress] = None   # opened once the run directory exists; the callback reads it then
+    callback = (lambda kind, seed, m: bar(kind, seed, m)) if progress else None
     chunked = ChunkedTrain(cfg, callback=callback)   # builds env + networks: fails before any file exists
     if run_dir is None and out_root is not None:
         run_dir = new_run_dir(out_root, cfg)
@@ -291,7 +292,7 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
         ts = chunked.init(keys)
     log = MetricsLog(run_dir / "metrics.jsonl" if run_dir else None, cfg, start)
     if progress:
-        bar = holder["bar"] = Progress(cfg, initial=start)
+        bar = Progress(cfg, initial=start)
         if log.evals:
             bar.last_eval = float(np.mean([r["eval_return"] for r in log.evals[max(log.evals)].values()]))
     plan = chunk_plan(cfg, start)
@@ -377,7 +378,4 @@ def plot_curve(ev: Dict[str, np.ndarray], cfg: Config, path: Path) -> None:
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    os.replace(tmp, path)
+    save_figure(fig, path)

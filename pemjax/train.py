@@ -9,6 +9,7 @@ Metrics leave the device only through the optional ``callback`` (``jax.debug.cal
 """
 from __future__ import annotations
 
+import time
 from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import flax.struct
@@ -262,7 +263,6 @@ class ChunkedTrain:
         return jax.vmap(chunk)
 
     def compiled(self, ts, seed_ids, n_blocks: int, rem: int):
-        import time
         if (n_blocks, rem) not in self._compiled:
             t0 = time.perf_counter()
             self._compiled[(n_blocks, rem)] = jax.jit(self._fn(n_blocks, rem)).lower(ts, seed_ids).compile()

@@ -349,9 +349,6 @@ def test_mappo_shared_path_uses_only_valid_dims(env):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-@pytest.mark.xfail(strict=True, reason="pemjax.networks.MaskedLayerNorm multiplies by the mask instead of "
-                   "selecting: (x - mu)**2 of a padded |x| > ~1e19 overflows and inf/NaN * 0 is NaN. Fix: "
-                   "x = jnp.where(mask, x, 0.0) before the statistics; then drop this marker.")
 def test_padding_with_huge_or_nonfinite_garbage():
     """The env pads with zeros, so this never happens in training; the contract is stricter."""
     tr = _trainer("sar", "happo")
