@@ -80,14 +80,20 @@ class MultiAgentEnv:
 
     # ---- helpers for subclasses ------------------------------------------------------------
     def check_actions(self, actions) -> jax.Array:
-        """Validate shape/dtype at trace time; return the actions as a JAX array.
+        """Validate shape/dtype at trace time; return the actions as a 32-bit JAX array.
 
-        Continuous: float ``[N, action_dim]``; non-finite entries are replaced by 0 and
-        out-of-range ones clipped to ``[action_low, action_high]`` (documented behaviour: NaN or
-        inf actions never produce NaN observations). Discrete: integer ``[N]``; out-of-range
-        indices are clipped to the agent's valid range."""
-        actions = jnp.asarray(actions)
+        Continuous: float ``[N, action_dim]``, returned as float32; non-finite entries are replaced
+        by 0 and out-of-range ones clipped to ``[action_low, action_high]`` (documented behaviour:
+        NaN or inf actions never produce NaN observations). Discrete: integer ``[N]``, returned as
+        int32; out-of-range indices are clipped to the agent's valid range. Host (numpy) inputs
+        wider than 32 bits are cleaned in their own dtype before the conversion, so float64 1e39
+        clips to ``action_high`` and uint32/int64 indices beyond int32 clip instead of wrapping;
+        narrow inputs (float16, int8, ...) come back as the same 32-bit types as any other, so the
+        action dtype never changes an environment's state types."""
+        if not isinstance(actions, jax.Array):  # host input: keep its own dtype until cleaned
+            actions = np.asarray(actions)
         n = self.num_agents
+        wide_host = isinstance(actions, np.ndarray) and (actions.dtype.itemsize > 4 or actions.dtype == np.uint32)
         if self.continuous:
             expected = (n, self.action_dim)
             if actions.shape != expected:
@@ -97,6 +103,9 @@ class MultiAgentEnv:
             if not jnp.issubdtype(actions.dtype, jnp.floating):
                 raise TypeError(
                     f"{self.name}: continuous actions must be floats of shape {expected}; got dtype {actions.dtype}")
+            if wide_host:
+                actions = np.clip(np.where(np.isfinite(actions), actions, 0.0), self.action_low, self.action_high)
+            actions = jnp.asarray(actions, jnp.float32)
             actions = jnp.where(jnp.isfinite(actions), actions, 0.0)
             return jnp.clip(actions, self.action_low, self.action_high)
         expected = (n,)
@@ -106,7 +115,10 @@ class MultiAgentEnv:
         if not jnp.issubdtype(actions.dtype, jnp.integer):
             raise TypeError(
                 f"{self.name}: discrete actions must be integers of shape {expected}; got dtype {actions.dtype}")
-        return jnp.clip(actions, 0, jnp.asarray(self.action_dims) - 1)
+        top = np.asarray(self.action_dims) - 1
+        if wide_host:
+            actions = np.clip(actions.astype(object), 0, top).astype(np.int64)  # exact for any int width
+        return jnp.clip(jnp.asarray(actions, jnp.int32), 0, jnp.asarray(top, jnp.int32))
 
     def sample_actions(self, key: jax.Array) -> jax.Array:
         """Uniform random valid actions, in the environment's own format."""

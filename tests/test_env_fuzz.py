@@ -405,16 +405,15 @@ def test_other_widths_are_converted_to_the_same_actions(case):
         np.testing.assert_array_equal(np.asarray(got).astype(expected.dtype), expected, err_msg=f"{env.name}: {dtype}")
 
 
-# brax computes metrics["reward_ctrl"] in the action's dtype, so float16 / bfloat16 actions turn
-# that state leaf into float16 and a scan over steps refuses the changed carry type
-NARROW_CHANGES_STATE = {"halfcheetah_6x1", "halfcheetah_2x3", "ant_4x2", "walker2d_2x3", "hopper_3x1"}
+# check_actions returns float32 / int32 whatever the input width: brax computes
+# metrics["reward_ctrl"] in the action's dtype, so a float16 action reaching brax would turn that
+# state leaf into float16 and a scan over steps would refuse the changed carry type (the MA-MuJoCo
+# tasks failed this test until check_actions cast to 32 bits)
 
 
-def test_narrow_actions_leave_every_output_type_unchanged(case, request):
+def test_narrow_actions_leave_every_output_type_unchanged(case):
     """The state must keep its types whatever the action width, or the env cannot be scanned."""
     env = case.env
-    if env.continuous and env.name in NARROW_CHANGES_STATE:
-        request.applymarker(pytest.mark.xfail(strict=True, reason="brax metrics['reward_ctrl'] takes the action dtype"))
     zeros = np.zeros(_action_shape(env), np.float32 if env.continuous else np.int32)
     types = _out_types(env, zeros)
     for dtype in NARROW[env.continuous]:
@@ -463,17 +462,14 @@ def test_wrong_shapes_fail_at_trace_time_naming_the_expected_shape(case):
     _assert_one_line_naming(err, str(shape), str(wrong[0]))
 
 
-# ---- known gap: the 32-bit conversion happens before the clip ------------------------------------
-# check_actions converts with jnp.asarray first (64-bit and unsigned types become int32 / float32,
-# wrapping or overflowing) and clips afterwards, so these inputs escape the documented "clipped to
-# the agent's valid range" / "clipped to [action_low, action_high]": uint32 2**32-1 comes back as
-# -1 (unclipped), int64 2**32+2 acts as index 2, float64 1e39 acts as 0. Strict: when check_actions
-# clips before converting, this xpasses and the mark must go.
+# ---- wide host inputs: cleaned in their own dtype, then converted --------------------------------
+# jnp.asarray alone would wrap or overflow these (uint32 2**32-1 -> -1, int64 2**32+2 -> 2, float64
+# 1e39 -> inf -> 0); check_actions clips numpy inputs wider than 32 bits before converting, so they
+# obey the documented "clipped to the agent's valid range" / "clipped to [action_low, action_high]".
 WIDE_INTS = (("uint32", 2 ** 32 - 1), ("uint32", 2 ** 31), ("int64", 2 ** 32 + 2), ("int64", -2 ** 32 + 1))
 WIDE_FLOATS = (1e39, -1e39, 1e300)
 
 
-@pytest.mark.xfail(strict=True, reason="check_actions converts to 32 bits before clipping (see comment)")
 def test_wide_number_types_are_clipped_like_narrow_ones(case):
     env = case.env
     if env.continuous:
