@@ -3,6 +3,12 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-dev
+# the MA-MuJoCo tasks need the [brax] extra: installed on demand by the targets that train/bench them
+BRAX_STAMP := $(VENV)/.installed-brax
+MAMUJOCO_TASKS := halfcheetah_6x1 halfcheetah_2x3 ant_4x2 walker2d_2x3 hopper_3x1 humanoid_9|8
+NEEDS_BRAX = $(if $(filter $(MAMUJOCO_TASKS),$(ENV)),$(BRAX_STAMP),)
+# a run directory is named <time>_<env>_<algo>
+RUN_NEEDS_BRAX = $(if $(strip $(foreach t,$(MAMUJOCO_TASKS),$(findstring $(t),$(RUN)))),$(BRAX_STAMP),)
 
 ENV   ?= spread
 ALGO  ?= pem_happo
@@ -10,14 +16,15 @@ SEEDS ?= 4
 STEPS ?=
 TRAIN_ARGS ?=
 
-.PHONY: setup test test-slow train resume bench-env bench-train render clean help
+.PHONY: setup setup-brax test test-slow train resume bench-env bench-mamujoco bench-train render clean help
 
 help:
 	@echo "make train ENV=spread [ALGO=pem_happo SEEDS=4 STEPS=2000000]   train (creates .venv)"
+	@echo "make train ENV=halfcheetah_6x1                                  MA-MuJoCo on brax (installs the [brax] extra)"
 	@echo "make test                                                       fast test suite"
 	@echo "make test-slow                                                  slow learning / parity tests"
 	@echo "make resume RUN=runs/<time>_<env>_<algo>                       continue a killed run"
-	@echo "make bench-env | bench-train                                    throughput benchmarks"
+	@echo "make bench-env | bench-train | bench-mamujoco                   throughput benchmarks"
 	@echo "make setup                                                      install .venv only"
 
 $(STAMP): pyproject.toml
@@ -26,7 +33,13 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	@touch $(STAMP)
 
+$(BRAX_STAMP): $(STAMP)
+	$(PY) -m pip install -q -e '.[dev,brax]'
+	@touch $(BRAX_STAMP)
+
 setup: $(STAMP)
+
+setup-brax: $(BRAX_STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest
@@ -34,12 +47,12 @@ test: $(STAMP)
 test-slow: $(STAMP)
 	$(PY) -m pytest -m slow -o addopts='-q'
 
-train: $(STAMP)
-	$(PY) -m pemjax train --env $(ENV) --algo $(ALGO) --seeds $(SEEDS) $(if $(STEPS),--steps $(STEPS),) $(TRAIN_ARGS)
+train: $(STAMP) $(NEEDS_BRAX)
+	$(PY) -m pemjax train --env '$(ENV)' --algo $(ALGO) --seeds $(SEEDS) $(if $(STEPS),--steps $(STEPS),) $(TRAIN_ARGS)
 
-resume: $(STAMP)
+resume: $(STAMP) $(RUN_NEEDS_BRAX)
 	@test -n "$(RUN)" || { echo "make resume: set RUN=runs/<time>_<env>_<algo> (a run directory to continue)"; exit 2; }
-	$(PY) -m pemjax train --resume $(RUN) $(TRAIN_ARGS)
+	$(PY) -m pemjax train --resume '$(RUN)' $(TRAIN_ARGS)
 
 # JaxMARL (the peer in the benchmarks) lives in its own venv: it pins other gymnasium versions.
 PEERS := .venv-peers
@@ -52,6 +65,10 @@ PEER_ENV = PEMJAX_JAXMARL_PYTHON=$(abspath $(PEERS))/bin/python
 
 bench-env: $(STAMP) $(PEERS)/.installed
 	$(PEER_ENV) $(PY) benchmarks/bench_env.py $(BENCH_ARGS)
+
+# every MA-MuJoCo task at 1, 64, 512 envs beside brax's own single-agent env (no JaxMARL needed)
+bench-mamujoco: $(BRAX_STAMP)
+	$(PY) benchmarks/bench_env.py --suite mamujoco $(BENCH_ARGS)
 
 bench-train: $(STAMP) $(PEERS)/.installed
 	$(PEER_ENV) $(PY) benchmarks/bench_train.py $(BENCH_ARGS)

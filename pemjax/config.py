@@ -297,8 +297,9 @@ def validate(cfg: Config) -> Config:
 
 
 def env_defaults(env: str) -> Dict[str, Any]:
-    """The per-environment config file (``configs/<env>.toml``), or {} when there is none."""
-    path = CONFIG_DIR / f"{env}.toml"
+    """The per-environment config file (``configs/<env>.toml``, with ``|`` written ``_`` so that
+    ``humanoid_9|8`` reads ``humanoid_9_8.toml``), or {} when there is none."""
+    path = CONFIG_DIR / f"{env.replace('|', '_')}.toml"
     if not path.exists():
         return {}
     with open(path, "rb") as f:
