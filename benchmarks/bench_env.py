@@ -14,11 +14,20 @@ Peers, measured in the same run on the same machine, for envs that have one:
 
     python benchmarks/bench_env.py [--envs spread,sar,sar_swarm] [--sizes 1,64,256,1024,4096] [--steps 200]
         [--actions discrete|continuous] [--quick]
+    python benchmarks/bench_env.py --suite mamujoco [--envs ...] [--sizes 1,64,512] [--steps 100]
 
 The defaults (what ``make bench-env`` runs) cover spread with its peers and the swarm
 search-and-rescue envs ``sar`` (4 UAVs) and ``sar_swarm`` (16 UAVs, the scaling case), which have
 no peer; ``--actions`` picks their action space too (``sar`` with discrete actions is
 ``sar_discrete``). 256 is among the sizes because issue 4 asks for SAR at 1, 256 and 4096 envs.
+
+``--suite mamujoco`` (what ``make bench-mamujoco`` runs; needs the ``[brax]`` extra) measures
+every MA-MuJoCo task (halfcheetah_6x1, halfcheetah_2x3, ant_4x2, walker2d_2x3, hopper_3x1,
+humanoid_9|8) at 1, 64 and 512 envs, T=100, 3 timed calls, beside its peer: brax's own
+single-agent env on the same backend (``generalized``) under brax's training wrappers
+(``EpisodeWrapper`` with 1000 steps, ``AutoResetWrapper``), random uniform actions in [-1, 1],
+the same way. The ratio is then the cost of the multi-agent wrapper (action scatter, per-agent
+observation gather, flags) over the physics. It writes ``bench_results/bench_mamujoco.json``.
 
 Writes ``bench_results/bench_env.json``. This file imports only jax/numpy at module level so the
 JaxMARL interpreter can run its peer half (``--peer-jaxmarl``) without pemjax's dependencies.
@@ -44,6 +53,12 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SIZES = (1, 64, 256, 1024, 4096)
 #: what ``make bench-env`` measures: spread (with peers) and both SAR presets (no peer)
 DEFAULT_ENVS = ("spread", "sar", "sar_swarm")
+#: ``--suite NAME`` -> (envs, sizes, steps per call, timed calls, default output file)
+SUITES = {
+    "default": (DEFAULT_ENVS, DEFAULT_SIZES, 200, 5, "bench_env.json"),
+    "mamujoco": (("halfcheetah_6x1", "halfcheetah_2x3", "ant_4x2", "walker2d_2x3", "hopper_3x1", "humanoid_9|8"),
+                 (1, 64, 512), 100, 3, "bench_mamujoco.json"),
+}
 #: our registry name -> names of the same task in the peer libraries
 PEERS = {"spread": {"jaxmarl": "MPE_simple_spread_v3", "mpe2": "simple_spread_v3"}}
 
@@ -81,14 +96,19 @@ def measure_scan(init: Callable[[jax.Array], Any], step_random: Callable[[jax.Ar
     return {"compile_s": compile_s, "call_s": sec, "steps_per_s": num_envs * steps / sec}
 
 
-def ours(name: str, continuous: bool, num_envs: int, steps: int, reps: int) -> Dict[str, float]:
+def _make_ours(name: str, continuous: bool):
     sys.path.insert(0, str(ROOT))
     import envs
     from envs.registry import valid_kwargs
-    from envs.wrappers import AutoResetWrapper
 
     kwargs = {"continuous": continuous} if "continuous" in valid_kwargs(name) else {}
-    env = AutoResetWrapper(envs.make(name, **kwargs))
+    return envs.make(name, **kwargs)
+
+
+def ours(name: str, continuous: bool, num_envs: int, steps: int, reps: int) -> Dict[str, float]:
+    from envs.wrappers import AutoResetWrapper
+
+    env = AutoResetWrapper(_make_ours(name, continuous))
 
     def step_random(key, state):
         k_act, k_step = jax.random.split(key)
@@ -96,6 +116,26 @@ def ours(name: str, continuous: bool, num_envs: int, steps: int, reps: int) -> D
         return state, jnp.sum(reward)
 
     return measure_scan(lambda k: env.reset(k)[1], step_random, num_envs, steps, reps)
+
+
+def brax_peer(task: str, num_envs: int, steps: int, reps: int) -> Dict[str, float]:
+    """brax's single-agent env of an MA-MuJoCo task, same backend as ours, brax's training wrappers."""
+    sys.path.insert(0, str(ROOT))
+    import brax.envs
+    from brax.envs.wrappers.training import AutoResetWrapper as BraxAutoReset, EpisodeWrapper
+
+    from envs.mamujoco.partitions import TASKS
+
+    ours_env = _make_ours(task, False)
+    env = BraxAutoReset(EpisodeWrapper(brax.envs.get_environment(TASKS[task].brax_env, backend=ours_env.backend),
+                                       episode_length=ours_env.max_steps, action_repeat=1))
+    act_size = int(env.action_size)
+
+    def step_random(key, state):
+        state = env.step(state, jax.random.uniform(key, (act_size,), minval=-1.0, maxval=1.0))
+        return state, state.reward
+
+    return measure_scan(env.reset, step_random, num_envs, steps, reps)
 
 
 def jaxmarl_inprocess(task: str, continuous: bool, num_envs: int, steps: int, reps: int) -> Dict[str, float]:
@@ -172,30 +212,47 @@ def machine() -> Dict[str, Any]:
             "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()]}
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line on stderr, exit 2
+        self.exit(2, f"bench_env: error: {message} (see --help)\n")
+
+
 def main(argv: Optional[List[str]] = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--envs", default=",".join(DEFAULT_ENVS),
-                   help=f"comma-separated registry names (default {','.join(DEFAULT_ENVS)})")
-    p.add_argument("--sizes", default=None, help="comma-separated numbers of vmapped envs "
-                   f"(default {','.join(map(str, DEFAULT_SIZES))})")
-    p.add_argument("--steps", type=int, default=None, help="scan length T per call (default 200, quick 50)")
-    p.add_argument("--reps", type=int, default=None, help="timed calls per size (default 5, quick 2)")
+    p = _Parser(description=__doc__.split("\n")[0])
+    p.add_argument("--suite", choices=tuple(SUITES), default="default",
+                   help="default: spread (with its peers), sar, sar_swarm; mamujoco: every MA-MuJoCo task beside "
+                        "brax's single-agent env (needs the [brax] extra). Sets the defaults of --envs, --sizes, "
+                        "--steps, --reps and --out")
+    p.add_argument("--envs", default=None, help="comma-separated registry names (default: the suite's; "
+                   f"default suite {','.join(DEFAULT_ENVS)})")
+    p.add_argument("--sizes", default=None, help="comma-separated numbers of vmapped envs (default: the suite's; "
+                   f"default suite {','.join(map(str, DEFAULT_SIZES))}, mamujoco 1,64,512)")
+    p.add_argument("--steps", type=int, default=None, help="scan length T per call (default 200, mamujoco 100, quick 50)")
+    p.add_argument("--reps", type=int, default=None, help="timed calls per size (default 5, mamujoco 3, quick 2)")
     p.add_argument("--actions", choices=("discrete", "continuous"), default="discrete",
                    help="action space for envs that have both (peers default to discrete too)")
     p.add_argument("--mpe2-episodes", type=int, default=None, help="mpe2 episodes (default 40, quick 4)")
     p.add_argument("--quick", action="store_true", help="sizes 1,64, T=50: a smoke run in seconds")
     p.add_argument("--no-peers", action="store_true", help="measure only our envs")
-    p.add_argument("--out", default=str(ROOT / "bench_results" / "bench_env.json"))
+    p.add_argument("--out", default=None, help="JSON report (default bench_results/bench_env.json, "
+                   "mamujoco suite bench_results/bench_mamujoco.json)")
     p.add_argument("--peer-jaxmarl", metavar="TASK", help=argparse.SUPPRESS)  # subprocess half
     args = p.parse_args(argv)
 
-    sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else ([1, 64] if args.quick else list(DEFAULT_SIZES))
-    steps = args.steps or (50 if args.quick else 200)
-    reps = args.reps or (2 if args.quick else 5)
+    suite_envs, suite_sizes, suite_steps, suite_reps, suite_out = SUITES[args.suite]
+    try:
+        sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else \
+            ([1, 64] if args.quick else list(suite_sizes))
+    except ValueError:
+        p.error(f"--sizes must be comma-separated integers; got {args.sizes!r}")
+    steps = args.steps or (50 if args.quick else suite_steps)
+    reps = args.reps or (2 if args.quick else suite_reps)
     episodes = args.mpe2_episodes or (4 if args.quick else 40)
     continuous = args.actions == "continuous"
     if any(n < 1 for n in sizes) or steps < 1 or reps < 1:
         p.error("--sizes, --steps and --reps must be positive")
+    names = [e.strip() for e in args.envs.split(",") if e.strip()] if args.envs else list(suite_envs)
+    out = Path(args.out) if args.out else ROOT / "bench_results" / suite_out
 
     if args.peer_jaxmarl:  # runs under the JaxMARL interpreter; prints one JSON line
         import importlib.metadata
@@ -203,14 +260,29 @@ def main(argv: Optional[List[str]] = None) -> dict:
         print(json.dumps({"version": importlib.metadata.version("jaxmarl"), "results": res}))
         return res
 
-    report: Dict[str, Any] = {"machine": machine(), "steps_per_call": steps, "reps": reps, "actions": args.actions,
-                              "envs": {}}
-    for name in [e.strip() for e in args.envs.split(",") if e.strip()]:
+    sys.path.insert(0, str(ROOT))
+    from envs.mamujoco.partitions import TASKS as MAMUJOCO_TASKS
+    from envs import registered as registry_names
+
+    unknown = [n for n in names if n not in registry_names()]
+    if unknown:
+        p.error(f"unknown env {unknown[0]!r}; valid: {', '.join(registry_names())}")
+    if any(n in MAMUJOCO_TASKS for n in names):
+        try:
+            import brax  # noqa: F401
+        except ImportError:
+            p.error("the MA-MuJoCo tasks need brax, which is not installed: pip install -e '.[brax]' "
+                    "(or run make bench-mamujoco)")
+
+    report: Dict[str, Any] = {"machine": machine(), "suite": args.suite, "steps_per_call": steps, "reps": reps,
+                              "actions": args.actions, "envs": {}}
+    for name in names:
         entry: Dict[str, Any] = {"ours": {}, "notes": []}
         for n in sizes:
             entry["ours"][n] = ours(name, continuous, n, steps, reps)
+            print(f"  {name} ours {n} envs: {entry['ours'][n]['steps_per_s']:,.0f} steps/s", flush=True)
         peers = {} if args.no_peers else PEERS.get(name, {})
-        jm = mp = None
+        jm = mp = bx = None
         if "jaxmarl" in peers:
             jm, note = jaxmarl_peer(peers["jaxmarl"], continuous, sizes, steps, reps)
             entry["jaxmarl"] = jm
@@ -219,34 +291,56 @@ def main(argv: Optional[List[str]] = None) -> dict:
             mp, note = mpe2_peer(peers["mpe2"], continuous, episodes)
             entry["mpe2"] = mp
             entry["notes"].append(note)
-        if not peers:
+        if name in MAMUJOCO_TASKS and not args.no_peers:
+            import brax
+
+            bx = {n: brax_peer(name, n, steps, reps) for n in sizes}
+            entry["brax"] = bx
+            entry["notes"].append(f"brax {brax.__version__} {MAMUJOCO_TASKS[name].brax_env} (single agent, "
+                                  "same backend, EpisodeWrapper + AutoResetWrapper)")
+        elif not peers:
             entry["notes"].append("no peer implementation to compare with" if not args.no_peers else "peers off")
         rows = []
         for n in sizes:
             o = entry["ours"][n]["steps_per_s"]
-            j = jm[n]["steps_per_s"] if jm else None
-            m = mp["steps_per_s"] if mp else None
-            rows.append({"num_envs": n, "ours": o, "ours_compile_s": entry["ours"][n]["compile_s"], "jaxmarl": j,
-                         "jaxmarl_compile_s": jm[n]["compile_s"] if jm else None, "mpe2": m,
-                         "ours_over_jaxmarl": o / j if j else None, "ours_over_mpe2": o / m if m else None})
+            row = {"num_envs": n, "ours": o, "ours_compile_s": entry["ours"][n]["compile_s"]}
+            if bx is not None:
+                row.update(brax=bx[n]["steps_per_s"], brax_compile_s=bx[n]["compile_s"],
+                           ours_over_brax=o / bx[n]["steps_per_s"])
+            else:
+                j = jm[n]["steps_per_s"] if jm else None
+                m = mp["steps_per_s"] if mp else None
+                row.update(jaxmarl=j, jaxmarl_compile_s=jm[n]["compile_s"] if jm else None, mpe2=m,
+                           ours_over_jaxmarl=o / j if j else None, ours_over_mpe2=o / m if m else None)
+            rows.append(row)
         entry["table"] = rows
         report["envs"][name] = entry
 
-        print(f"\n{name} ({args.actions} actions), env steps/s, T={steps} steps per call, median of {reps}")
-        header = f"{'envs':>6} {'ours':>12} {'compile s':>9} {'jaxmarl':>12} {'compile s':>9} {'mpe2':>9} " \
-                 f"{'x jaxmarl':>9} {'x mpe2':>9}"
-        print(header)
-        print("-" * len(header))
-        for r in rows:
-            print(f"{r['num_envs']:>6} {_fmt(r['ours']):>12} {r['ours_compile_s']:>9.2f} {_fmt(r['jaxmarl']):>12} "
-                  f"{_fmt(r['jaxmarl_compile_s']):>9} {_fmt(r['mpe2']):>9} {_fmt(r['ours_over_jaxmarl']):>9} "
-                  f"{_fmt(r['ours_over_mpe2']):>9}")
+        actions = "continuous" if name in MAMUJOCO_TASKS else args.actions
+        print(f"\n{name} ({actions} actions), env steps/s, T={steps} steps per call, median of {reps}")
+        if bx is not None:
+            header = f"{'envs':>6} {'ours':>12} {'compile s':>9} {'brax':>12} {'compile s':>9} {'x brax':>7}"
+            print(header)
+            print("-" * len(header))
+            for r in rows:
+                print(f"{r['num_envs']:>6} {_fmt(r['ours']):>12} {r['ours_compile_s']:>9.2f} {_fmt(r['brax']):>12} "
+                      f"{r['brax_compile_s']:>9.2f} {r['ours_over_brax']:>7.2f}")
+        else:
+            header = f"{'envs':>6} {'ours':>12} {'compile s':>9} {'jaxmarl':>12} {'compile s':>9} {'mpe2':>9} " \
+                     f"{'x jaxmarl':>9} {'x mpe2':>9}"
+            print(header)
+            print("-" * len(header))
+            for r in rows:
+                print(f"{r['num_envs']:>6} {_fmt(r['ours']):>12} {r['ours_compile_s']:>9.2f} {_fmt(r['jaxmarl']):>12} "
+                      f"{_fmt(r['jaxmarl_compile_s']):>9} {_fmt(r['mpe2']):>9} {_fmt(r['ours_over_jaxmarl']):>9} "
+                      f"{_fmt(r['ours_over_mpe2']):>9}")
         for note in entry["notes"]:
             print(f"  note: {note}")
 
-    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2, default=float))
+    tmp = out.with_suffix(out.suffix + ".tmp")
+    tmp.write_text(json.dumps(report, indent=2, default=float))
+    os.replace(tmp, out)  # a killed run leaves the previous report whole
     print(f"\nwrote {out}")
     return report
 

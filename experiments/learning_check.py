@@ -14,51 +14,34 @@ The full default (10M steps x 4 seeds x 4 runs) takes hours on a 2-core CPU; see
 """
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import sys
-import time
 from pathlib import Path
 from typing import Any, Dict, List, Sequence
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run as a script from anywhere, ahead of any stale install
+sys.path.insert(0, str(ROOT / "experiments"))
 
-if __name__ == "__main__" and "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-    # A guard: training calls once wedged on this 2-core machine (root cause, a batched LAPACK QR in
-    # the initializer, is fixed in pemjax/networks.py); single-threaded Eigen measured as fast.
-    # Set before jax creates its CPU client; an explicit XLA_FLAGS setting wins.
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+import _study  # noqa: E402
 
-import numpy as np  # noqa: E402
+if __name__ == "__main__":
+    _study.single_threaded_eigen()
 
 from pemjax.cliutil import comma_list  # noqa: E402
 from pemjax.config import ALGOS, ConfigError, load_config  # noqa: E402
-from pemjax.stats import mean_ci95  # noqa: E402
 
 #: final eval team return to reach (mean over seeds)
 TARGETS = {"spread": -65.0, "reference": -12.0}
-ALGO_LABEL = {"happo": "HAPPO", "pem_happo": "PEM+HAPPO", "mappo": "MAPPO", "pem_mappo": "PEM+MAPPO",
-              "haa2c": "HAA2C", "pem_haa2c": "PEM+HAA2C"}
-
-
-def _fail(msg: str) -> None:
-    print(f"learning_check: error: {msg}", file=sys.stderr)
-    sys.exit(2)
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2
-        _fail(f"{message} (see --help)")
+_fail = _study.failer("learning_check")
 
 
 def _list(text: str, flag: str, allowed: Sequence[str]) -> List[str]:
     return comma_list(text, flag, allowed, _fail)
 
 
-def parse_args(argv=None) -> argparse.Namespace:
-    p = _Parser(description=__doc__.splitlines()[0])
+def parse_args(argv=None):
+    p = _study.Parser(_fail, description=__doc__.splitlines()[0])
     p.add_argument("--steps", default="10e6", help="environment steps per seed (default 10e6)")
     p.add_argument("--seeds", type=int, default=4, help="seeds per (env, algo), trained at once (default 4)")
     p.add_argument("--envs", default=",".join(TARGETS), help="comma-separated, from: " + ", ".join(TARGETS))
@@ -69,15 +52,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="root of the per-run output directories (default runs/learning_check)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     a = p.parse_args(argv)
-    try:
-        steps = float(a.steps)
-    except ValueError:
-        _fail(f"--steps {a.steps!r} is not a number (e.g. 10e6)")
-    if not (steps >= 1 and steps.is_integer()):
-        _fail(f"--steps {a.steps!r} must be a whole number of env steps >= 1")
-    a.steps = int(steps)
-    if a.seeds < 1:
-        _fail(f"--seeds {a.seeds} must be a positive integer")
+    a.steps = _study.parse_steps(a.steps, _fail, example="10e6")
+    _study.check_seeds(a.seeds, _fail)
     a.envs = _list(a.envs, "--envs", tuple(TARGETS))
     a.algos = _list(a.algos, "--algos", ALGOS)
     try:  # every config is valid before the first run compiles
@@ -100,27 +76,18 @@ def results_table(rows: Sequence[Dict[str, Any]]) -> str:
     lines = ["| env | algo | steps/seed | seeds | final eval team return (mean ± 95% CI) | target | met? | wall s |",
              "|---|---|---:|---:|---|---:|---|---:|"]
     for r in rows:
-        lines.append(f"| {r['env']} | {ALGO_LABEL.get(r['algo'], r['algo'])} | {r['steps_per_seed']:,} | "
+        lines.append(f"| {r['env']} | {_study.label(r['algo'])} | {r['steps_per_seed']:,} | "
                      f"{r['seeds']} | {r['final_mean']:.2f} ± {r['final_ci95']:.2f} | {r['target']:g} | "
                      f"{verdict(r['final_mean'], r['target'])} | {r['wall_s']:.0f} |")
     return "\n".join(lines)
 
 
 def plot_curves(rows: Sequence[Dict[str, Any]], path: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     env_names = list(dict.fromkeys(r["env"] for r in rows))
-    fig, axes = plt.subplots(1, len(env_names), figsize=(5.5 * len(env_names), 4), dpi=110, squeeze=False)
-    for ax, env in zip(axes[0], env_names):
+    fig, axes = _study.panels(len(env_names))
+    for ax, env in zip(axes, env_names):
         for r in (r for r in rows if r["env"] == env):
-            x = np.asarray(r["curve_env_steps"])
-            y = np.asarray(r["curve_eval_return"])  # [seeds, evals]
-            mean, ci = mean_ci95(y, axis=0)
-            label = f"{ALGO_LABEL.get(r['algo'], r['algo'])} ({r['seeds']} seeds)"
-            line, = ax.plot(x, mean, lw=2, marker="o", ms=3, label=label)  # markers: visible with one eval
-            ax.fill_between(x, mean - ci, mean + ci, color=line.get_color(), alpha=0.2)
+            _study.plot_mean_ci(ax, r, "eval_return")
         ax.axhline(TARGETS[env], color="k", ls="--", lw=1, label=f"target {TARGETS[env]:g}")
         ax.set_title(f"{env} (continuous), mean ± 95% CI")
         ax.set_xlabel("environment steps per seed")
@@ -133,22 +100,10 @@ def plot_curves(rows: Sequence[Dict[str, Any]], path: Path) -> None:
 
 
 def run_one(cfg, runs_root: Path, progress: bool) -> Dict[str, Any]:
-    from pemjax.runner import run_training
-
-    t0 = time.perf_counter()
-    res = run_training(cfg, out_root=runs_root, progress=progress, plot=True)
-    wall = time.perf_counter() - t0
-    s = res["summary"]
-    ev = res["output"]["eval"]
-    final = np.asarray(ev["eval_return"])[:, -1]
-    mean, ci = mean_ci95(final)
-    return {"env": cfg.env, "algo": cfg.algo, "seeds": cfg.seeds, "steps_per_seed": s["total_steps"],
-            "final_mean": float(mean), "final_ci95": float(ci), "final_per_seed": [float(v) for v in final],
-            "target": TARGETS[cfg.env], "met": bool(mean >= TARGETS[cfg.env]), "wall_s": wall,
-            "compile_s": s["compile_time_s"], "steps_per_second": s["steps_per_second"],
-            "run_dir": str(res["run_dir"]),
-            "curve_env_steps": [int(v) for v in np.asarray(ev["env_steps"])[0]],
-            "curve_eval_return": np.asarray(ev["eval_return"]).tolist()}
+    row = _study.train_row(cfg, runs_root, progress, "eval_return")
+    row["target"] = TARGETS[cfg.env]
+    row["met"] = bool(row["final_mean"] >= TARGETS[cfg.env])
+    return row
 
 
 def main(argv=None) -> int:
@@ -156,18 +111,15 @@ def main(argv=None) -> int:
     out_dir, runs_root = Path(a.out), Path(a.runs)
     rows = []
     for (env, algo), cfg in a.configs.items():
-        print(f"== {env} / {ALGO_LABEL.get(algo, algo)}: {cfg.seeds} seeds x {cfg.num_iterations * cfg.batch_size:,} "
+        print(f"== {env} / {_study.label(algo)}: {cfg.seeds} seeds x {cfg.num_iterations * cfg.batch_size:,} "
               f"steps", flush=True)
         rows.append(run_one(cfg, runs_root, progress=not a.no_progress))
     print()
     print(results_table(rows))
-    out_dir.mkdir(parents=True, exist_ok=True)
     result = {"targets": TARGETS, "args": {"steps": a.steps, "seeds": a.seeds, "envs": a.envs, "algos": a.algos},
               "xla_flags": os.environ.get("XLA_FLAGS", ""),
               "config_note": "continuous actions, HARL's MPE defaults (pemjax/configs/mpe.toml)", "runs": rows}
-    tmp = out_dir / ".learning_check.json.tmp"
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, out_dir / "learning_check.json")
+    _study.write_json(out_dir / "learning_check.json", result)
     plot_curves(rows, out_dir / "learning_check.png")
     print(f"wrote {out_dir / 'learning_check.json'} and {out_dir / 'learning_check.png'}")
     return 0

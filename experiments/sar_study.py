@@ -20,22 +20,19 @@ development CPU with nothing else running; see docs/SAR.md for the measurements.
 """
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import sys
-import time
 from pathlib import Path
-from typing import Any, Dict, List, Sequence
+from typing import Any, Dict, Sequence
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run as a script from anywhere, ahead of any stale install
+sys.path.insert(0, str(ROOT / "experiments"))
 
-if __name__ == "__main__" and "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-    # the same guard as experiments/learning_check.py (set before jax creates its CPU client)
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+import _study  # noqa: E402
 
-import numpy as np  # noqa: E402
+if __name__ == "__main__":
+    _study.single_threaded_eigen()
 
 from pemjax.cliutil import comma_list  # noqa: E402
 from pemjax.config import ALGOS, ConfigError, load_config  # noqa: E402
@@ -46,22 +43,11 @@ DEFAULT_ALGOS = ("pem_mappo", "mappo", "happo", "pem_happo")
 DEFAULT_STEPS = "8e5"
 #: the goal: PEM+HAPPO's final normalized return on sar, mean over seeds
 GOAL_ENV, GOAL_ALGO, GOAL_MIN = "sar", "pem_happo", 0.8
-ALGO_LABEL = {"happo": "HAPPO", "pem_happo": "PEM+HAPPO", "mappo": "MAPPO", "pem_mappo": "PEM+MAPPO",
-              "haa2c": "HAA2C", "pem_haa2c": "PEM+HAA2C"}
+fail = _study.failer("sar_study")
 
 
-def _fail(msg: str) -> None:
-    print(f"sar_study: error: {msg}", file=sys.stderr)
-    sys.exit(2)
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2
-        _fail(f"{message} (see --help)")
-
-
-def parse_args(argv=None) -> argparse.Namespace:
-    p = _Parser(description=__doc__.splitlines()[0])
+def parse_args(argv=None):
+    p = _study.Parser(fail, description=__doc__.splitlines()[0])
     p.add_argument("--steps", default=DEFAULT_STEPS, help=f"environment steps per seed (default {DEFAULT_STEPS})")
     p.add_argument("--seeds", type=int, default=4, help="seeds per (env, algo), trained at once (default 4)")
     p.add_argument("--envs", default=",".join(ENVS), help="comma-separated, from: " + ", ".join(ENVS))
@@ -74,23 +60,16 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="episodes per baseline policy (default 256)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     a = p.parse_args(argv)
-    try:
-        steps = float(a.steps)
-    except ValueError:
-        _fail(f"--steps {a.steps!r} is not a number (e.g. 8e5)")
-    if not (steps >= 1 and steps.is_integer()):
-        _fail(f"--steps {a.steps!r} must be a whole number of env steps >= 1")
-    a.steps = int(steps)
-    if a.seeds < 1:
-        _fail(f"--seeds {a.seeds} must be a positive integer")
+    a.steps = _study.parse_steps(a.steps, fail, example="8e5")
+    _study.check_seeds(a.seeds, fail)
     if a.baseline_episodes < 2:
-        _fail(f"--baseline-episodes {a.baseline_episodes} must be >= 2 (for a CI)")
-    a.envs = comma_list(a.envs, "--envs", ENVS, _fail)
-    a.algos = comma_list(a.algos, "--algos", ALGOS, _fail)
+        fail(f"--baseline-episodes {a.baseline_episodes} must be >= 2 (for a CI)")
+    a.envs = comma_list(a.envs, "--envs", ENVS, fail)
+    a.algos = comma_list(a.algos, "--algos", ALGOS, fail)
     try:  # every config is valid before anything compiles
         a.configs = {(e, al): config_for(e, al, a.steps, a.seeds) for e in a.envs for al in a.algos}
     except ConfigError as e:
-        _fail(str(e))
+        fail(str(e))
     return a
 
 
@@ -135,7 +114,7 @@ def results_table(rows: Sequence[Dict[str, Any]], base: Dict[str, Dict[str, Dict
     for r in rows:
         b = base[r["env"]]
         goal = goal_verdict(r["final_mean"], b["scripted"]["mean"]) if r["goal_applies"] else "—"
-        lines.append(f"| {r['env']} | {ALGO_LABEL.get(r['algo'], r['algo'])} | {r['steps_per_seed']:,} | "
+        lines.append(f"| {r['env']} | {_study.label(r['algo'])} | {r['steps_per_seed']:,} | "
                      f"{r['seeds']} | {r['final_mean']:.3f} ± {r['final_ci95']:.3f} | "
                      f"{b['scripted']['mean']:.3f} ± {b['scripted']['ci95']:.3f} | "
                      f"{b['random']['mean']:.3f} ± {b['random']['ci95']:.3f} | {goal} | {r['wall_s']:.0f} |")
@@ -143,19 +122,11 @@ def results_table(rows: Sequence[Dict[str, Any]], base: Dict[str, Dict[str, Dict
 
 
 def plot_curves(rows: Sequence[Dict[str, Any]], base: Dict[str, Dict[str, Dict[str, float]]], path: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     env_names = list(dict.fromkeys(r["env"] for r in rows))
-    fig, axes = plt.subplots(1, len(env_names), figsize=(5.5 * len(env_names), 4), dpi=110, squeeze=False)
-    for ax, env in zip(axes[0], env_names):
+    fig, axes = _study.panels(len(env_names))
+    for ax, env in zip(axes, env_names):
         for r in (r for r in rows if r["env"] == env):
-            x = np.asarray(r["curve_env_steps"])
-            mean, ci = mean_ci95(np.asarray(r["curve_eval_normalized_return"]), axis=0)  # [seeds, evals]
-            label = f"{ALGO_LABEL.get(r['algo'], r['algo'])} ({r['seeds']} seeds)"
-            line, = ax.plot(x, mean, lw=2, marker="o", ms=3, label=label)  # markers: visible with one eval
-            ax.fill_between(x, mean - ci, mean + ci, color=line.get_color(), alpha=0.2)
+            _study.plot_mean_ci(ax, r, "eval_normalized_return")
         for name, style in (("scripted", "--"), ("random", ":")):
             ax.axhline(base[env][name]["mean"], color="k", ls=style, lw=1,
                        label=f"{name} {base[env][name]['mean']:.3f}")
@@ -173,22 +144,9 @@ def plot_curves(rows: Sequence[Dict[str, Any]], base: Dict[str, Dict[str, Dict[s
 
 
 def run_one(cfg, runs_root: Path, progress: bool) -> Dict[str, Any]:
-    from pemjax.runner import run_training
-
-    t0 = time.perf_counter()
-    res = run_training(cfg, out_root=runs_root, progress=progress, plot=True)
-    wall = time.perf_counter() - t0
-    s, ev = res["summary"], res["output"]["eval"]
-    curve = np.asarray(ev["eval_normalized_return"])  # [seeds, evals]
-    mean, ci = mean_ci95(curve[:, -1])
-    return {"env": cfg.env, "algo": cfg.algo, "seeds": cfg.seeds, "steps_per_seed": s["total_steps"],
-            "final_mean": float(mean), "final_ci95": float(ci), "final_per_seed": [float(v) for v in curve[:, -1]],
-            "final_eval_team_return_mean": s["final_eval_return_mean"],
-            "goal_applies": cfg.env == GOAL_ENV and cfg.algo == GOAL_ALGO,
-            "wall_s": wall, "compile_s": s["compile_time_s"], "steps_per_second": s["steps_per_second"],
-            "run_dir": str(res["run_dir"]),
-            "curve_env_steps": [int(v) for v in np.asarray(ev["env_steps"])[0]],
-            "curve_eval_normalized_return": curve.tolist()}
+    row = _study.train_row(cfg, runs_root, progress, "eval_normalized_return")
+    row["goal_applies"] = cfg.env == GOAL_ENV and cfg.algo == GOAL_ALGO
+    return row
 
 
 def main(argv=None) -> int:
@@ -201,7 +159,7 @@ def main(argv=None) -> int:
               + ", ".join(f"{k} {v['mean']:.3f} ± {v['ci95']:.3f}" for k, v in base[env].items()), flush=True)
     rows = []
     for (env, algo), cfg in a.configs.items():
-        print(f"== {env} / {ALGO_LABEL.get(algo, algo)}: {cfg.seeds} seeds x {cfg.num_iterations * cfg.batch_size:,} "
+        print(f"== {env} / {_study.label(algo)}: {cfg.seeds} seeds x {cfg.num_iterations * cfg.batch_size:,} "
               f"steps", flush=True)
         rows.append(run_one(cfg, runs_root, progress=not a.no_progress))
     print()
@@ -210,7 +168,6 @@ def main(argv=None) -> int:
     if goal is not None:
         verdict = goal_verdict(goal["final_mean"], base[GOAL_ENV]["scripted"]["mean"])
         print(f"goal (PEM+HAPPO on sar >= {GOAL_MIN:g} and above scripted): {verdict}")
-    out_dir.mkdir(parents=True, exist_ok=True)
     result = {"goal": {"env": GOAL_ENV, "algo": GOAL_ALGO, "min_normalized_return": GOAL_MIN,
                        "above_scripted": True,
                        "verdict": None if goal is None else goal_verdict(goal["final_mean"],
@@ -220,9 +177,7 @@ def main(argv=None) -> int:
               "xla_flags": os.environ.get("XLA_FLAGS", ""),
               "config_note": "per-env defaults from pemjax/configs/<env>.toml; only total_steps and seeds set here",
               "baselines": base, "runs": rows}
-    tmp = out_dir / ".sar_study.json.tmp"
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, out_dir / "sar_study.json")
+    _study.write_json(out_dir / "sar_study.json", result)
     plot_curves(rows, base, out_dir / "sar_study.png")
     print(f"wrote {out_dir / 'sar_study.json'} and {out_dir / 'sar_study.png'}")
     return 0

@@ -240,6 +240,8 @@ def validate(cfg: Config) -> Config:
         envs.make(cfg.env, **dict(cfg.env_kwargs))
     except (ValueError, TypeError) as e:
         raise ConfigError(f"config: env_kwargs={dict(cfg.env_kwargs)!r} rejected by {cfg.env!r}: {e}") from None
+    except ImportError as e:  # an optional extra (brax for the MA-MuJoCo tasks) is not installed
+        raise ConfigError(f"config: env {cfg.env!r} cannot be built: {e}") from None
     if cfg.algo not in ALGOS:
         _fail("algo", cfg.algo, f"valid algorithms: {', '.join(ALGOS)}")
     for key in ("seeds", "total_steps", "num_envs", "rollout_len", "ppo_epoch", "num_minibatch",

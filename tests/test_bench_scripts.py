@@ -1,6 +1,7 @@
-"""Smoke tests of benchmarks/bench_train.py and experiments/learning_check.py: bad arguments are
-one-line errors (exit 2) before anything compiles; one minuscule run of each prints its table and
-writes its JSON (one jit compile each, MAPPO, tiny shapes)."""
+"""Smoke tests of benchmarks/bench_train.py, benchmarks/bench_env.py and the experiment scripts
+(learning_check, mamujoco_study; sar_study's are in test_sar_train.py): bad arguments are one-line errors (exit 2) before
+anything compiles; one minuscule run of each prints its table and writes its JSON (one jit
+compile each, tiny shapes; the MA-MuJoCo one is slow and needs brax)."""
 import dataclasses
 import importlib.util
 import json
@@ -31,10 +32,18 @@ def _load(rel: str):
     ("experiments/learning_check.py", ["--steps", "0"], ">= 1"),
     ("experiments/learning_check.py", ["--steps", "lots"], "not a number"),
     ("experiments/learning_check.py", ["--seeds", "0"], "positive"),
+    ("experiments/mamujoco_study.py", ["--envs", "ant_4x2,spread"], "unknown 'spread'"),
+    ("experiments/mamujoco_study.py", ["--algos", "happo,sac"], "unknown 'sac'"),
+    ("experiments/mamujoco_study.py", ["--steps", "lots"], "not a number"),
+    ("experiments/mamujoco_study.py", ["--seeds", "-1"], "positive"),
+    ("benchmarks/bench_env.py", ["--envs", "spread,moon"], "unknown env 'moon'"),
+    ("benchmarks/bench_env.py", ["--sizes", "1,x"], "comma-separated integers"),
+    ("benchmarks/bench_env.py", ["--suite", "atari"], "invalid choice"),
 ])
 def test_bad_arguments_are_one_line_errors(script, argv, needle, capsys):
+    mod = _load(script)
     with pytest.raises(SystemExit) as exc:
-        _load(script).parse_args(argv)
+        (mod.main if script.startswith("benchmarks/bench_env") else mod.parse_args)(argv)
     assert exc.value.code == 2
     err = capsys.readouterr().err
     lines = err.strip().splitlines()
@@ -113,3 +122,25 @@ def test_learning_check_tiny_run(tmp_path, monkeypatch, capsys):
     assert row["met"] == (row["final_mean"] >= -65.0)
     assert (tmp_path / "res" / "learning_check.png").stat().st_size > 0
     assert Path(row["run_dir"]).is_dir() and (Path(row["run_dir"]) / "summary.json").exists()
+
+
+@pytest.mark.slow
+def test_mamujoco_study_tiny_run(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("brax")
+    ms = _load("experiments/mamujoco_study.py")
+    real = ms.config_for
+
+    def tiny(env, algo, steps, seeds):
+        cfg = real(env, algo, steps, seeds)
+        return dataclasses.replace(cfg, num_envs=2, rollout_len=8, hidden=(8,), eval_episodes=1, eval_every=1,
+                                   env_kwargs={"max_steps": 20})
+
+    monkeypatch.setattr(ms, "config_for", tiny)
+    ms.main(["--steps", "16", "--seeds", "2", "--envs", "hopper_3x1", "--algos", "happo",
+             "--out", str(tmp_path / "res"), "--runs", str(tmp_path / "runs"), "--no-progress"])
+    res = json.loads((tmp_path / "res" / "mamujoco_study.json").read_text())
+    (row,) = res["runs"]
+    assert row["env"] == "hopper_3x1" and row["steps_per_seed"] == 16 and len(row["curve_eval_return"]) == 2
+    assert f"| hopper_3x1 | HAPPO | 16 | 2 | {row['final_mean']:.1f} ± {row['final_ci95']:.1f} |" in \
+        capsys.readouterr().out
+    assert (tmp_path / "res" / "mamujoco_study.png").stat().st_size > 0

@@ -278,3 +278,42 @@ def test_hopper_termination_and_truncation_are_distinct():
     np.testing.assert_array_equal(o["term"], np.repeat(o["b_done"][:, None] > 0.5, 3, 1))
     assert o["term"][0].all() and not o["trunc"][0].any()
     np.testing.assert_array_equal(o["trunc"][:, 0], ~o["term"][:, 0])  # past the limit: whichever is not terminal
+
+
+# ---- through the trainer -----------------------------------------------------------------------
+# tiny network, batch and episodes; 2 iterations = one evaluation block
+TINY = {"total_steps": 32, "num_envs": 2, "rollout_len": 8, "eval_every": 2, "eval_episodes": 1,
+        "hidden": [16], "ppo_epoch": 2, "num_minibatch": 2, "critic_epoch": 1, "env_kwargs": {"max_steps": 20}}
+
+
+def test_every_algorithm_traces_on_mamujoco():
+    """A training iteration (rollout, GAE, actor and critic updates) traces for every algorithm on
+    a task whose agents have different observation sizes, with per-agent shapes."""
+    from pemjax.config import ALGOS, load_config
+    from pemjax.train import Trainer
+
+    for algo in ALGOS:
+        tr = Trainer(load_config("hopper_3x1", algo, TINY))
+        ts = jax.eval_shape(tr.init, jax.random.PRNGKey(0))
+        ts, met = jax.eval_shape(tr.iteration, ts)
+        assert met["entropy_per_agent"].shape == (3,), algo
+        assert ts.obs.shape == (TINY["num_envs"], 3, 11), algo
+        assert met["critic_loss"].shape == (), algo
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ("happo", "pem_happo", "haa2c", "pem_haa2c", "mappo", "pem_mappo"))
+def test_cli_trains_every_algorithm_on_halfcheetah(algo, tmp_path):
+    """``make train ENV=halfcheetah_6x1 ALGO=...`` path: the CLI, every algorithm, a tiny budget."""
+    import json
+
+    from pemjax.cli import main as cli_main
+    over = [f"--set={k}={json.dumps(v)}" for k, v in TINY.items() if k not in ("total_steps", "env_kwargs")]
+    rc = cli_main(["train", "--env", "halfcheetah_6x1", "--algo", algo, "--seeds", "2", "--steps", "32",
+                   "--out", str(tmp_path), "--no-progress", "--no-plot", "--set", "env_kwargs.max_steps=20", *over])
+    assert rc == 0
+    (run,) = list(tmp_path.iterdir())
+    s = json.loads((run / "summary.json").read_text())
+    assert np.isfinite(s["final_eval_return_mean"]) and s["total_steps"] == 32
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 2 * 2 and all(np.isfinite(r["critic_loss"]) for r in rows)

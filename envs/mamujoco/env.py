@@ -23,6 +23,9 @@ brax is an optional extra: this module imports it only when an environment is bu
 """
 from __future__ import annotations
 
+import contextlib
+import io
+import warnings
 from typing import Any, List, Tuple
 
 import jax
@@ -39,7 +42,10 @@ INSTALL_HINT = "pip install -e '.[brax]'"
 
 def _import_brax():
     try:
-        import brax.envs  # noqa: F401  (heavy; only when a task is built)
+        # mujoco.mjx prints "Failed to import warp ..." on import when the optional NVIDIA Warp
+        # backend is absent (it never is on CPU): that line is noise here, so import quietly
+        with contextlib.redirect_stdout(io.StringIO()):
+            import brax.envs  # noqa: F401  (heavy; only when a task is built)
     except ImportError as e:  # ImportError keeps test_env_fuzz's optional-dependency skip working
         raise ImportError(f"the MA-MuJoCo tasks need brax, which is not installed: {INSTALL_HINT}") from e
     return brax.envs
@@ -118,7 +124,9 @@ class MaMuJoCo(MultiAgentEnv):
         if backend not in BACKENDS:
             raise ValueError(f"{task}: backend must be one of {', '.join(BACKENDS)}; got {backend!r}")
         spec = TASKS[task]
-        self._brax = _import_brax().get_environment(spec.brax_env, backend=backend)
+        with warnings.catch_warnings():  # brax 0.14 warns on every model load that it is unmaintained
+            warnings.filterwarnings("ignore", message="Brax System, piplines and environments", category=UserWarning)
+            self._brax = _import_brax().get_environment(spec.brax_env, backend=backend)
         layout = JointLayout(self._brax.sys.mj_model)
 
         # action scatter: actuator a of brax reads actions[agent_of[a], slot_of[a]]
