@@ -27,7 +27,8 @@ humanoid_9|8) at 1, 64 and 512 envs, T=100, 3 timed calls, beside its peer: brax
 single-agent env on the same backend (``generalized``) under brax's training wrappers
 (``EpisodeWrapper`` with 1000 steps, ``AutoResetWrapper``), random uniform actions in [-1, 1],
 the same way. The ratio is then the cost of the multi-agent wrapper (action scatter, per-agent
-observation gather, flags) over the physics. It writes ``bench_results/bench_mamujoco.json``.
+observation gather, flags) over the physics; it is given per wall second and per CPU-second of
+the process (``time.process_time``, all threads), which does not depend on other load. It writes ``bench_results/bench_mamujoco.json``.
 
 Writes ``bench_results/bench_env.json``. This file imports only jax/numpy at module level so the
 JaxMARL interpreter can run its peer half (``--peer-jaxmarl``) without pemjax's dependencies.
@@ -85,15 +86,19 @@ def measure_scan(init: Callable[[jax.Array], Any], step_random: Callable[[jax.Ar
     compiled = jax.jit(run).lower(key, states).compile()
     compile_s = time.perf_counter() - t0
     states, total = jax.block_until_ready(compiled(jax.random.fold_in(key, 0), states))  # warm-up
-    times = []
+    times, cpu = [], []
     for r in range(reps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         states, total = jax.block_until_ready(compiled(jax.random.fold_in(key, r + 1), states))
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     if not np.isfinite(float(total)):
         raise RuntimeError("non-finite rewards during the benchmark rollout")
     sec = statistics.median(times)
-    return {"compile_s": compile_s, "call_s": sec, "steps_per_s": num_envs * steps / sec}
+    # per CPU-second of this process (all its threads): unlike wall time, this does not depend on
+    # what else the machine runs, so ratios measured on a busy machine stay meaningful
+    return {"compile_s": compile_s, "call_s": sec, "steps_per_s": num_envs * steps / sec,
+            "steps_per_cpu_s": num_envs * steps / max(statistics.median(cpu), 1e-9)}
 
 
 def _make_ours(name: str, continuous: bool):
@@ -268,9 +273,8 @@ def main(argv: Optional[List[str]] = None) -> dict:
     if unknown:
         p.error(f"unknown env {unknown[0]!r}; valid: {', '.join(registry_names())}")
     if any(n in MAMUJOCO_TASKS for n in names):
-        try:
-            import brax  # noqa: F401
-        except ImportError:
+        import importlib.util
+        if importlib.util.find_spec("brax") is None:
             p.error("the MA-MuJoCo tasks need brax, which is not installed: pip install -e '.[brax]' "
                     "(or run make bench-mamujoco)")
 
@@ -292,11 +296,11 @@ def main(argv: Optional[List[str]] = None) -> dict:
             entry["mpe2"] = mp
             entry["notes"].append(note)
         if name in MAMUJOCO_TASKS and not args.no_peers:
-            import brax
+            import importlib.metadata
 
             bx = {n: brax_peer(name, n, steps, reps) for n in sizes}
             entry["brax"] = bx
-            entry["notes"].append(f"brax {brax.__version__} {MAMUJOCO_TASKS[name].brax_env} (single agent, "
+            entry["notes"].append(f"brax {importlib.metadata.version('brax')} {MAMUJOCO_TASKS[name].brax_env} (single agent, "
                                   "same backend, EpisodeWrapper + AutoResetWrapper)")
         elif not peers:
             entry["notes"].append("no peer implementation to compare with" if not args.no_peers else "peers off")
@@ -305,8 +309,10 @@ def main(argv: Optional[List[str]] = None) -> dict:
             o = entry["ours"][n]["steps_per_s"]
             row = {"num_envs": n, "ours": o, "ours_compile_s": entry["ours"][n]["compile_s"]}
             if bx is not None:
+                oc, bc = entry["ours"][n]["steps_per_cpu_s"], bx[n]["steps_per_cpu_s"]
                 row.update(brax=bx[n]["steps_per_s"], brax_compile_s=bx[n]["compile_s"],
-                           ours_over_brax=o / bx[n]["steps_per_s"])
+                           ours_over_brax=o / bx[n]["steps_per_s"], ours_per_cpu_s=oc, brax_per_cpu_s=bc,
+                           ours_over_brax_cpu=oc / bc)
             else:
                 j = jm[n]["steps_per_s"] if jm else None
                 m = mp["steps_per_s"] if mp else None
@@ -319,12 +325,14 @@ def main(argv: Optional[List[str]] = None) -> dict:
         actions = "continuous" if name in MAMUJOCO_TASKS else args.actions
         print(f"\n{name} ({actions} actions), env steps/s, T={steps} steps per call, median of {reps}")
         if bx is not None:
-            header = f"{'envs':>6} {'ours':>12} {'compile s':>9} {'brax':>12} {'compile s':>9} {'x brax':>7}"
+            header = f"{'envs':>6} {'ours':>10} {'per cpu-s':>10} {'compile s':>9} {'brax':>10} {'per cpu-s':>10} " \
+                     f"{'compile s':>9} {'x brax':>7} {'(cpu)':>6}"
             print(header)
             print("-" * len(header))
             for r in rows:
-                print(f"{r['num_envs']:>6} {_fmt(r['ours']):>12} {r['ours_compile_s']:>9.2f} {_fmt(r['brax']):>12} "
-                      f"{r['brax_compile_s']:>9.2f} {r['ours_over_brax']:>7.2f}")
+                print(f"{r['num_envs']:>6} {_fmt(r['ours']):>10} {_fmt(r['ours_per_cpu_s']):>10} "
+                      f"{r['ours_compile_s']:>9.2f} {_fmt(r['brax']):>10} {_fmt(r['brax_per_cpu_s']):>10} "
+                      f"{r['brax_compile_s']:>9.2f} {r['ours_over_brax']:>7.2f} {r['ours_over_brax_cpu']:>6.2f}")
         else:
             header = f"{'envs':>6} {'ours':>12} {'compile s':>9} {'jaxmarl':>12} {'compile s':>9} {'mpe2':>9} " \
                      f"{'x jaxmarl':>9} {'x mpe2':>9}"

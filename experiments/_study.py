@@ -18,6 +18,8 @@ from typing import Any, Callable, Dict, Optional
 
 import numpy as np
 
+ROOT = Path(__file__).resolve().parents[1]
+
 ALGO_LABEL = {"happo": "HAPPO", "pem_happo": "PEM+HAPPO", "mappo": "MAPPO", "pem_mappo": "PEM+MAPPO",
               "haa2c": "HAA2C", "pem_haa2c": "PEM+HAA2C"}
 
@@ -69,6 +71,43 @@ def check_seeds(seeds: int, fail: Callable[[str], None]) -> None:
         fail(f"--seeds {seeds} must be a positive integer")
 
 
+def add_common_arguments(p: argparse.ArgumentParser, name: str, default_steps: str, envs, default_envs,
+                         default_algos) -> None:
+    """The flags every study has: --steps --seeds --envs --algos --out --runs --no-progress."""
+    from pemjax.config import ALGOS
+
+    p.add_argument("--steps", default=default_steps, help=f"environment steps per seed (default {default_steps})")
+    p.add_argument("--seeds", type=int, default=4, help="seeds per (env, algo), trained at once (default 4)")
+    p.add_argument("--envs", default=",".join(default_envs), help="comma-separated, from: " + ", ".join(envs))
+    p.add_argument("--algos", default=",".join(default_algos), help="comma-separated, from: " + ", ".join(ALGOS))
+    p.add_argument("--out", default=str(ROOT / "experiments" / "results"),
+                   help=f"directory for {name}.json / .png (default experiments/results)")
+    p.add_argument("--runs", default=str(ROOT / "runs" / name),
+                   help=f"root of the per-run output directories (default runs/{name})")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def check_common_arguments(a: argparse.Namespace, fail: Callable[[str], None], envs, example: str) -> None:
+    """Checks and converts the flags of ``add_common_arguments`` in place (one-line errors)."""
+    from pemjax.cliutil import comma_list
+    from pemjax.config import ALGOS
+
+    a.steps = parse_steps(a.steps, fail, example=example)
+    check_seeds(a.seeds, fail)
+    a.envs = comma_list(a.envs, "--envs", tuple(envs), fail)
+    a.algos = comma_list(a.algos, "--algos", ALGOS, fail)
+
+
+def make_configs(a: argparse.Namespace, config_for: Callable, fail: Callable[[str], None]) -> None:
+    """``a.configs[(env, algo)]``, every one validated before anything compiles."""
+    from pemjax.config import ConfigError
+
+    try:
+        a.configs = {(e, al): config_for(e, al, a.steps, a.seeds) for e in a.envs for al in a.algos}
+    except ConfigError as e:
+        fail(str(e))
+
+
 def train_row(cfg, runs_root: Path, progress: bool, curve_key: str) -> Dict[str, Any]:
     """One ``run_training`` call (all seeds at once) summarised: the final value of the eval metric
     ``curve_key`` (mean, 95% CI, per seed), its curve ``[seeds, evals]`` and the run's timing."""
@@ -100,14 +139,25 @@ def plot_mean_ci(ax, row: Dict[str, Any], curve_key: str) -> None:
     ax.fill_between(x, mean - ci, mean + ci, color=line.get_color(), alpha=0.2)
 
 
-def panels(n: int):
-    """``(fig, axes)``: ``n`` side-by-side panels on the Agg backend."""
+def plot_panels(rows, curve_key: str, decorate: Callable[[Any, str], None], path: Path) -> None:
+    """One panel per env (in ``rows`` order), each algorithm's mean ± 95% CI curve on it, then
+    ``decorate(ax, env)`` for titles, reference lines and legend; saved atomically to ``path``."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, n, figsize=(5.5 * n, 4), dpi=110, squeeze=False)
-    return fig, axes[0]
+    from pemjax.runner import save_figure
+
+    env_names = list(dict.fromkeys(r["env"] for r in rows))
+    fig, axes = plt.subplots(1, len(env_names), figsize=(5.5 * len(env_names), 4), dpi=110, squeeze=False)
+    for ax, env in zip(axes[0], env_names):
+        for r in (r for r in rows if r["env"] == env):
+            plot_mean_ci(ax, r, curve_key)
+        ax.set_xlabel("environment steps per seed")
+        ax.grid(alpha=0.3)
+        decorate(ax, env)
+    fig.tight_layout()
+    save_figure(fig, path)
 
 
 def write_json(path: Path, obj: Any, default: Optional[Callable] = None) -> None:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
-from typing import Any, Dict, List, Sequence
+from typing import Any, Dict, Sequence
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run as a script from anywhere, ahead of any stale install
@@ -28,38 +28,19 @@ import _study  # noqa: E402
 if __name__ == "__main__":
     _study.single_threaded_eigen()
 
-from pemjax.cliutil import comma_list  # noqa: E402
-from pemjax.config import ALGOS, ConfigError, load_config  # noqa: E402
+from pemjax.config import load_config  # noqa: E402
 
 #: final eval team return to reach (mean over seeds)
 TARGETS = {"spread": -65.0, "reference": -12.0}
 _fail = _study.failer("learning_check")
 
 
-def _list(text: str, flag: str, allowed: Sequence[str]) -> List[str]:
-    return comma_list(text, flag, allowed, _fail)
-
-
 def parse_args(argv=None):
     p = _study.Parser(_fail, description=__doc__.splitlines()[0])
-    p.add_argument("--steps", default="10e6", help="environment steps per seed (default 10e6)")
-    p.add_argument("--seeds", type=int, default=4, help="seeds per (env, algo), trained at once (default 4)")
-    p.add_argument("--envs", default=",".join(TARGETS), help="comma-separated, from: " + ", ".join(TARGETS))
-    p.add_argument("--algos", default="happo,pem_happo", help="comma-separated, from: " + ", ".join(ALGOS))
-    p.add_argument("--out", default=str(ROOT / "experiments" / "results"),
-                   help="directory for learning_check.json / .png (default experiments/results)")
-    p.add_argument("--runs", default=str(ROOT / "runs" / "learning_check"),
-                   help="root of the per-run output directories (default runs/learning_check)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    _study.add_common_arguments(p, "learning_check", "10e6", TARGETS, TARGETS, ("happo", "pem_happo"))
     a = p.parse_args(argv)
-    a.steps = _study.parse_steps(a.steps, _fail, example="10e6")
-    _study.check_seeds(a.seeds, _fail)
-    a.envs = _list(a.envs, "--envs", tuple(TARGETS))
-    a.algos = _list(a.algos, "--algos", ALGOS)
-    try:  # every config is valid before the first run compiles
-        a.configs = {(e, al): config_for(e, al, a.steps, a.seeds) for e in a.envs for al in a.algos}
-    except ConfigError as e:
-        _fail(str(e))
+    _study.check_common_arguments(a, _fail, TARGETS, example="10e6")
+    _study.make_configs(a, config_for, _fail)
     return a
 
 
@@ -83,20 +64,13 @@ def results_table(rows: Sequence[Dict[str, Any]]) -> str:
 
 
 def plot_curves(rows: Sequence[Dict[str, Any]], path: Path) -> None:
-    env_names = list(dict.fromkeys(r["env"] for r in rows))
-    fig, axes = _study.panels(len(env_names))
-    for ax, env in zip(axes, env_names):
-        for r in (r for r in rows if r["env"] == env):
-            _study.plot_mean_ci(ax, r, "eval_return")
+    def decorate(ax, env):
         ax.axhline(TARGETS[env], color="k", ls="--", lw=1, label=f"target {TARGETS[env]:g}")
         ax.set_title(f"{env} (continuous), mean ± 95% CI")
-        ax.set_xlabel("environment steps per seed")
         ax.set_ylabel("eval team return")
-        ax.grid(alpha=0.3)
         ax.legend(loc="lower right", fontsize=8)
-    fig.tight_layout()
-    from pemjax.runner import save_figure
-    save_figure(fig, path)
+
+    _study.plot_panels(rows, "eval_return", decorate, path)
 
 
 def run_one(cfg, runs_root: Path, progress: bool) -> Dict[str, Any]:

@@ -6,23 +6,29 @@ under ``runs/mamujoco_study/<time>_<task>_<algo>/``) with the task's defaults fr
 the budget changed. Then: a table of the final deterministic evaluation team return (mean ± 95%
 CI over seeds, 8 episodes of 1000 steps per seed), training env-steps/s and compile time;
 ``mamujoco_study.json`` and ``mamujoco_study.png`` (eval return curves, mean ± 95% CI, one panel per
-task).
+task). The JSON and PNG are rewritten after every run (``"complete": false`` until the last), so a
+study cut short keeps its finished runs and ``--resume`` runs only the missing ones.
 
 Reference point: HARL reports HAPPO ≈ 7000 on HalfCheetah 2x3 after 10M steps on a GPU (MuJoCo
-physics). This budget is 2% of that on 2 CPU cores and brax's physics, so the numbers say how far
+physics). This budget is 1% of that on 2 CPU cores and brax's physics, so the numbers say how far
 a CPU hour gets, not where the algorithms end up.
 
-    python experiments/mamujoco_study.py [--steps 2e5] [--seeds 4] [--envs halfcheetah_6x1,ant_4x2]
+    python experiments/mamujoco_study.py [--steps 1e5] [--seeds 4] [--envs halfcheetah_6x1,ant_4x2]
         [--algos happo,pem_happo,mappo] [--out experiments/results] [--runs runs/mamujoco_study]
-        [--no-progress]
+        [--no-progress] [--resume]
 
-Needs the ``[brax]`` extra (``make setup-brax``). The default budget, 2e5 env steps per seed
-(50 iterations of 20 envs x 200 steps: one checkpoint chunk, one compile per run), is sized to take
-about an hour for the 6 runs on the 2-core development CPU; docs/MAMUJOCO.md has the measured time.
+Needs the ``[brax]`` extra (``make setup-brax``). The default budget, 1e5 env steps per seed
+(25 iterations of 20 envs x 200 steps: one chunk, one compile per run), is sized to fit the
+hour the issue allows for the 6 runs on the 2-core development CPU; one iteration of HARL's
+HalfCheetah settings is 90 full-batch actor steps (6 agents x 15 epochs) on 4 x 4000 samples, so
+the updates cost about as much as the physics. docs/MAMUJOCO.md has the measured times.
 """
 from __future__ import annotations
 
+import importlib.util
+import json
 import os
+import platform
 import sys
 from pathlib import Path
 from typing import Any, Dict, Sequence
@@ -36,13 +42,12 @@ import _study  # noqa: E402
 if __name__ == "__main__":
     _study.single_threaded_eigen()
 
-from pemjax.cliutil import comma_list  # noqa: E402
-from pemjax.config import ALGOS, ConfigError, load_config  # noqa: E402
+from pemjax.config import load_config  # noqa: E402
 
 TASKS = ("halfcheetah_6x1", "ant_4x2", "halfcheetah_2x3", "walker2d_2x3", "hopper_3x1", "humanoid_9|8")
 DEFAULT_ENVS = ("halfcheetah_6x1", "ant_4x2")
 DEFAULT_ALGOS = ("happo", "pem_happo", "mappo")
-DEFAULT_STEPS = "2e5"
+DEFAULT_STEPS = "1e5"
 #: published reference, quoted in the table and the JSON (not a target for this budget)
 HARL_REFERENCE = {"task": "HalfCheetah-v2 2x3 (MuJoCo)", "algo": "happo", "return": 7000, "steps": 10_000_000,
                   "source": "HARL (Zhong et al. 2024), MA-MuJoCo results, GPU"}
@@ -52,28 +57,15 @@ fail = _study.failer("mamujoco_study")
 
 def parse_args(argv=None):
     p = _study.Parser(fail, description=__doc__.splitlines()[0])
-    p.add_argument("--steps", default=DEFAULT_STEPS, help=f"environment steps per seed (default {DEFAULT_STEPS})")
-    p.add_argument("--seeds", type=int, default=4, help="seeds per (task, algo), trained at once (default 4)")
-    p.add_argument("--envs", default=",".join(DEFAULT_ENVS), help="comma-separated, from: " + ", ".join(TASKS))
-    p.add_argument("--algos", default=",".join(DEFAULT_ALGOS), help="comma-separated, from: " + ", ".join(ALGOS))
-    p.add_argument("--out", default=str(ROOT / "experiments" / "results"),
-                   help="directory for mamujoco_study.json / .png (default experiments/results)")
-    p.add_argument("--runs", default=str(ROOT / "runs" / "mamujoco_study"),
-                   help="root of the per-run output directories (default runs/mamujoco_study)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    _study.add_common_arguments(p, "mamujoco_study", DEFAULT_STEPS, TASKS, DEFAULT_ENVS, DEFAULT_ALGOS)
+    p.add_argument("--resume", action="store_true",
+                   help="keep the (task, algo) runs already in --out's mamujoco_study.json (same --steps and "
+                        "--seeds) and run only the others: the JSON is rewritten after every run")
     a = p.parse_args(argv)
-    a.steps = _study.parse_steps(a.steps, fail, example="2e5")
-    _study.check_seeds(a.seeds, fail)
-    a.envs = comma_list(a.envs, "--envs", TASKS, fail)
-    a.algos = comma_list(a.algos, "--algos", ALGOS, fail)
-    try:
-        import brax  # noqa: F401
-    except ImportError:
+    _study.check_common_arguments(a, fail, TASKS, example="1e5")
+    if importlib.util.find_spec("brax") is None:
         fail("the MA-MuJoCo tasks need brax, which is not installed: pip install -e '.[brax]' (or make setup-brax)")
-    try:  # every config is valid before anything compiles
-        a.configs = {(e, al): config_for(e, al, a.steps, a.seeds) for e in a.envs for al in a.algos}
-    except ConfigError as e:
-        fail(str(e))
+    _study.make_configs(a, config_for, fail)
     return a
 
 
@@ -95,44 +87,72 @@ def results_table(rows: Sequence[Dict[str, Any]]) -> str:
 
 
 def plot_curves(rows: Sequence[Dict[str, Any]], path: Path) -> None:
-    tasks = list(dict.fromkeys(r["env"] for r in rows))
-    fig, axes = _study.panels(len(tasks))
-    for ax, task in zip(axes, tasks):
-        for r in (r for r in rows if r["env"] == task):
-            _study.plot_mean_ci(ax, r, "eval_return")
+    def decorate(ax, task):
         ax.set_title(f"{task} (brax generalized), mean ± 95% CI")
-        ax.set_xlabel("environment steps per seed")
         ax.set_ylabel("eval team return (1000-step episodes)")
-        ax.grid(alpha=0.3)
         ax.legend(loc="upper left", fontsize=8)
-    fig.tight_layout()
-    from pemjax.runner import save_figure
-    save_figure(fig, path)
+
+    _study.plot_panels(rows, "eval_return", decorate, path)
+
+
+def machine() -> Dict[str, Any]:
+    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count()}
+
+
+def result_json(a, rows, complete: bool) -> Dict[str, Any]:
+    return {"complete": complete, "args": {"steps": a.steps, "seeds": a.seeds, "envs": a.envs, "algos": a.algos},
+            "xla_flags": os.environ.get("XLA_FLAGS", ""), "harl_reference": HARL_REFERENCE,
+            "config_note": "per-task defaults from pemjax/configs/<task>.toml; only total_steps and seeds set here",
+            "runs": rows}
+
+
+def previous_rows(path: Path, a) -> list:
+    """Rows of an earlier (possibly cut-short) study in ``path`` with the same budget and seeds."""
+    if not path.exists():
+        return []
+    try:
+        old = json.loads(path.read_text())
+        old_args, rows = old["args"], list(old["runs"])
+    except (ValueError, KeyError, TypeError) as e:
+        fail(f"--resume: {path} is not a study result ({e}); move it away or drop --resume")
+    if (old_args.get("steps"), old_args.get("seeds")) != (a.steps, a.seeds):
+        fail(f"--resume: {path} was made with --steps {old_args.get('steps')} --seeds {old_args.get('seeds')}, "
+             f"not {a.steps} / {a.seeds}; give those or drop --resume")
+    return rows
 
 
 def main(argv=None) -> int:
     a = parse_args(argv)
     out_dir, runs_root = Path(a.out), Path(a.runs)
-    rows = []
+    json_path, png_path = out_dir / "mamujoco_study.json", out_dir / "mamujoco_study.png"
+    rows = previous_rows(json_path, a) if a.resume else []
+    done = {(r["env"], r["algo"]) for r in rows}
     for (env, algo), cfg in a.configs.items():
+        if (env, algo) in done:
+            print(f"== {env} / {_study.label(algo)}: kept from {json_path}", flush=True)
+            continue
         print(f"== {env} / {_study.label(algo)}: {cfg.seeds} seeds x {cfg.num_iterations * cfg.batch_size:,} steps",
               flush=True)
-        rows.append(_study.train_row(cfg, runs_root, not a.no_progress, "eval_return"))
-        r = rows[-1]
+        r = _study.train_row(cfg, runs_root, not a.no_progress, "eval_return")
+        r["machine"] = machine()
+        rows.append(r)
         print(f"   final eval return {r['final_mean']:.1f} ± {r['final_ci95']:.1f}, {r['steps_per_second']:,.0f} "
               f"env-steps/s, compile {r['compile_s']:.0f} s, wall {r['wall_s']:.0f} s", flush=True)
+        # after every run, so a study cut short keeps what it finished (--resume continues it)
+        complete = all(k in {(x["env"], x["algo"]) for x in rows} for k in a.configs)
+        _study.write_json(json_path, result_json(a, rows, complete))
+        plot_curves(rows, png_path)
+    order = list(a.configs)
+    rows = sorted((r for r in rows if (r["env"], r["algo"]) in a.configs), key=lambda r: order.index((r["env"], r["algo"])))
     print()
     print(results_table(rows))
     print(f"reference: {HARL_REFERENCE['source']}: HAPPO ≈ {HARL_REFERENCE['return']} on {HARL_REFERENCE['task']} "
           f"after {HARL_REFERENCE['steps']:,} steps; this study ran {a.steps:,} steps per seed "
           f"({a.steps / HARL_REFERENCE['steps']:.1%} of that)")
-    result = {"args": {"steps": a.steps, "seeds": a.seeds, "envs": a.envs, "algos": a.algos},
-              "xla_flags": os.environ.get("XLA_FLAGS", ""), "harl_reference": HARL_REFERENCE,
-              "config_note": "per-task defaults from pemjax/configs/<task>.toml; only total_steps and seeds set here",
-              "machine": {"cpu_count": os.cpu_count()}, "runs": rows}
-    _study.write_json(out_dir / "mamujoco_study.json", result)
-    plot_curves(rows, out_dir / "mamujoco_study.png")
-    print(f"wrote {out_dir / 'mamujoco_study.json'} and {out_dir / 'mamujoco_study.png'}")
+    _study.write_json(json_path, result_json(a, rows, True))
+    plot_curves(rows, png_path)
+    print(f"wrote {json_path} and {png_path}")
     return 0
 
 

@@ -34,8 +34,7 @@ import _study  # noqa: E402
 if __name__ == "__main__":
     _study.single_threaded_eigen()
 
-from pemjax.cliutil import comma_list  # noqa: E402
-from pemjax.config import ALGOS, ConfigError, load_config  # noqa: E402
+from pemjax.config import load_config  # noqa: E402
 from pemjax.stats import mean_ci95  # noqa: E402
 
 ENVS = ("sar", "sar_discrete")
@@ -48,28 +47,14 @@ fail = _study.failer("sar_study")
 
 def parse_args(argv=None):
     p = _study.Parser(fail, description=__doc__.splitlines()[0])
-    p.add_argument("--steps", default=DEFAULT_STEPS, help=f"environment steps per seed (default {DEFAULT_STEPS})")
-    p.add_argument("--seeds", type=int, default=4, help="seeds per (env, algo), trained at once (default 4)")
-    p.add_argument("--envs", default=",".join(ENVS), help="comma-separated, from: " + ", ".join(ENVS))
-    p.add_argument("--algos", default=",".join(DEFAULT_ALGOS), help="comma-separated, from: " + ", ".join(ALGOS))
-    p.add_argument("--out", default=str(ROOT / "experiments" / "results"),
-                   help="directory for sar_study.json / .png (default experiments/results)")
-    p.add_argument("--runs", default=str(ROOT / "runs" / "sar_study"),
-                   help="root of the per-run output directories (default runs/sar_study)")
+    _study.add_common_arguments(p, "sar_study", DEFAULT_STEPS, ENVS, ENVS, DEFAULT_ALGOS)
     p.add_argument("--baseline-episodes", type=int, default=256,
                    help="episodes per baseline policy (default 256)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
     a = p.parse_args(argv)
-    a.steps = _study.parse_steps(a.steps, fail, example="8e5")
-    _study.check_seeds(a.seeds, fail)
+    _study.check_common_arguments(a, fail, ENVS, example="8e5")
     if a.baseline_episodes < 2:
         fail(f"--baseline-episodes {a.baseline_episodes} must be >= 2 (for a CI)")
-    a.envs = comma_list(a.envs, "--envs", ENVS, fail)
-    a.algos = comma_list(a.algos, "--algos", ALGOS, fail)
-    try:  # every config is valid before anything compiles
-        a.configs = {(e, al): config_for(e, al, a.steps, a.seeds) for e in a.envs for al in a.algos}
-    except ConfigError as e:
-        fail(str(e))
+    _study.make_configs(a, config_for, fail)
     return a
 
 
@@ -122,25 +107,18 @@ def results_table(rows: Sequence[Dict[str, Any]], base: Dict[str, Dict[str, Dict
 
 
 def plot_curves(rows: Sequence[Dict[str, Any]], base: Dict[str, Dict[str, Dict[str, float]]], path: Path) -> None:
-    env_names = list(dict.fromkeys(r["env"] for r in rows))
-    fig, axes = _study.panels(len(env_names))
-    for ax, env in zip(axes, env_names):
-        for r in (r for r in rows if r["env"] == env):
-            _study.plot_mean_ci(ax, r, "eval_normalized_return")
+    def decorate(ax, env):
         for name, style in (("scripted", "--"), ("random", ":")):
             ax.axhline(base[env][name]["mean"], color="k", ls=style, lw=1,
                        label=f"{name} {base[env][name]['mean']:.3f}")
         if env == GOAL_ENV:
             ax.axhline(GOAL_MIN, color="tab:red", ls="-.", lw=1, label=f"goal {GOAL_MIN:g}")
         ax.set_title(f"{env}, mean ± 95% CI over seeds")
-        ax.set_xlabel("environment steps per seed")
         ax.set_ylabel("eval normalized return (rescued / victims)")
         ax.set_ylim(-0.02, 1.02)
-        ax.grid(alpha=0.3)
         ax.legend(loc="center right", fontsize=7)
-    fig.tight_layout()
-    from pemjax.runner import save_figure
-    save_figure(fig, path)
+
+    _study.plot_panels(rows, "eval_normalized_return", decorate, path)
 
 
 def run_one(cfg, runs_root: Path, progress: bool) -> Dict[str, Any]:

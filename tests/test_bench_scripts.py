@@ -144,3 +144,14 @@ def test_mamujoco_study_tiny_run(tmp_path, monkeypatch, capsys):
     assert f"| hopper_3x1 | HAPPO | 16 | 2 | {row['final_mean']:.1f} ± {row['final_ci95']:.1f} |" in \
         capsys.readouterr().out
     assert (tmp_path / "res" / "mamujoco_study.png").stat().st_size > 0
+    assert res["complete"] and res["runs"][0]["machine"]["cpu_count"] >= 1
+    # --resume keeps the finished run (nothing is trained again) and rewrites the same table
+    monkeypatch.setattr(ms._study, "train_row", lambda *a, **k: pytest.fail("--resume retrained a finished run"))
+    argv = ["--steps", "16", "--seeds", "2", "--envs", "hopper_3x1", "--algos", "happo", "--out", str(tmp_path / "res"),
+            "--runs", str(tmp_path / "runs"), "--no-progress", "--resume"]
+    ms.main(argv)
+    assert "kept from" in capsys.readouterr().out
+    assert json.loads((tmp_path / "res" / "mamujoco_study.json").read_text())["runs"] == res["runs"]
+    with pytest.raises(SystemExit) as exc:  # a different budget cannot be resumed into the same table
+        ms.main([a if a != "16" else "32" for a in argv])
+    assert exc.value.code == 2 and "was made with --steps 16 --seeds 2" in capsys.readouterr().err
