@@ -344,13 +344,17 @@ def main(argv: Optional[List[str]] = None) -> dict:
                       f"{_fmt(r['ours_over_mpe2']):>9}")
         for note in entry["notes"]:
             print(f"  note: {note}")
+        _write_report(out, report)  # after every env: a run cut short keeps the envs it finished
 
+    print(f"\nwrote {out}")
+    return report
+
+
+def _write_report(out: Path, report: dict) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(out.suffix + ".tmp")
     tmp.write_text(json.dumps(report, indent=2, default=float))
     os.replace(tmp, out)  # a killed run leaves the previous report whole
-    print(f"\nwrote {out}")
-    return report
 
 
 if __name__ == "__main__":
