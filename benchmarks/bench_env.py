@@ -82,9 +82,9 @@ def measure_scan(init: Callable[[jax.Array], Any], step_random: Callable[[jax.Ar
 
     key = jax.random.PRNGKey(seed)
     states = jax.block_until_ready(jax.jit(jax.vmap(init))(jax.random.split(key, num_envs)))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     compiled = jax.jit(run).lower(key, states).compile()
-    compile_s = time.perf_counter() - t0
+    compile_s, compile_cpu_s = time.perf_counter() - t0, time.process_time() - c0
     states, total = jax.block_until_ready(compiled(jax.random.fold_in(key, 0), states))  # warm-up
     times, cpu = [], []
     for r in range(reps):
@@ -97,23 +97,24 @@ def measure_scan(init: Callable[[jax.Array], Any], step_random: Callable[[jax.Ar
     sec = statistics.median(times)
     # per CPU-second of this process (all its threads): unlike wall time, this does not depend on
     # what else the machine runs, so ratios measured on a busy machine stay meaningful
-    return {"compile_s": compile_s, "call_s": sec, "steps_per_s": num_envs * steps / sec,
+    return {"compile_s": compile_s, "compile_cpu_s": compile_cpu_s, "call_s": sec, "steps_per_s": num_envs * steps / sec,
             "steps_per_cpu_s": num_envs * steps / max(statistics.median(cpu), 1e-9)}
 
 
-def _make_ours(name: str, continuous: bool):
+def _make_ours(name: str, continuous: bool, **make_kwargs):
     sys.path.insert(0, str(ROOT))
     import envs
     from envs.registry import valid_kwargs
 
     kwargs = {"continuous": continuous} if "continuous" in valid_kwargs(name) else {}
-    return envs.make(name, **kwargs)
+    return envs.make(name, **kwargs, **make_kwargs)
 
 
-def ours(name: str, continuous: bool, num_envs: int, steps: int, reps: int) -> Dict[str, float]:
+def ours(name: str, continuous: bool, num_envs: int, steps: int, reps: int, **make_kwargs) -> Dict[str, float]:
+    """Our env ``name`` (extra ``envs.make`` keywords, e.g. ``backend=``, passed on), auto-resetting."""
     from envs.wrappers import AutoResetWrapper
 
-    env = AutoResetWrapper(_make_ours(name, continuous))
+    env = AutoResetWrapper(_make_ours(name, continuous, **make_kwargs))
 
     def step_random(key, state):
         k_act, k_step = jax.random.split(key)

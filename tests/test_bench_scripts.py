@@ -1,4 +1,4 @@
-"""Smoke tests of benchmarks/bench_train.py, benchmarks/bench_env.py and the experiment scripts
+"""Smoke tests of benchmarks/bench_train.py, bench_env.py, bench_brax_backends.py and the experiment scripts
 (learning_check, mamujoco_study; sar_study's are in test_sar_train.py): bad arguments are one-line errors (exit 2) before
 anything compiles; one minuscule run of each prints its table and writes its JSON (one jit
 compile each, tiny shapes; the MA-MuJoCo one is slow and needs brax)."""
@@ -39,11 +39,14 @@ def _load(rel: str):
     ("benchmarks/bench_env.py", ["--envs", "spread,moon"], "unknown env 'moon'"),
     ("benchmarks/bench_env.py", ["--sizes", "1,x"], "comma-separated integers"),
     ("benchmarks/bench_env.py", ["--suite", "atari"], "invalid choice"),
+    ("benchmarks/bench_brax_backends.py", ["--task", "spread"], "unknown task 'spread'"),
+    ("benchmarks/bench_brax_backends.py", ["--backends", "generalized,warp"], "unknown backend 'warp'"),
+    ("benchmarks/bench_brax_backends.py", ["--reps", "0"], "must be positive"),
 ])
 def test_bad_arguments_are_one_line_errors(script, argv, needle, capsys):
     mod = _load(script)
     with pytest.raises(SystemExit) as exc:
-        (mod.main if script.startswith("benchmarks/bench_env") else mod.parse_args)(argv)
+        (mod.main if script.startswith("benchmarks/") and "train" not in script else mod.parse_args)(argv)
     assert exc.value.code == 2
     err = capsys.readouterr().err
     lines = err.strip().splitlines()
