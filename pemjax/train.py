@@ -15,6 +15,7 @@ from typing import Any, Callable, Dict, List, Optional, Tuple
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 import envs
@@ -163,37 +164,42 @@ class Trainer:
 
 def _run_blocks(tr: Trainer, callback, ts: TrainState, seed_index, every: int, n_blocks: int, rem: int):
     """``n_blocks`` blocks of ``every`` iterations then one of ``rem`` (if > 0); every block ends with a
-    deterministic evaluation. Returns ``(ts, metrics [iters], eval [evals])``."""
-    cfg = tr.cfg
+    deterministic evaluation. Returns ``(ts, metrics [iters], eval [evals])``.
 
-    def one_iter(ts, _):
+    One ``lax.scan`` over all the chunk's iterations, with the evaluation in a ``lax.cond`` on a
+    flag of the scan's inputs: the flag is a constant, the same for every seed, so under ``vmap``
+    the cond stays a branch (not a select that would evaluate every iteration), and the iteration
+    and the evaluation are each compiled once, however the chunk divides into blocks."""
+    cfg = tr.cfg
+    total = n_blocks * every + rem
+    is_eval = np.zeros(total, bool)
+    is_eval[every - 1::every] = True
+    is_eval[-1] = True
+    eval_at = np.flatnonzero(is_eval)
+
+    def evaluate(ts):
+        k_eval, key = jax.random.split(ts.key)
+        ev = tr.evaluate(ts.actor_params, k_eval)
+        ev["eval_iteration"] = ts.iteration
+        ev["env_steps"] = ts.iteration * cfg.batch_size
+        if callback is not None:
+            jax.debug.callback(lambda i, m: callback("eval", i, m), seed_index, ev)
+        return ts.replace(key=key), ev
+
+    ev_like = jax.eval_shape(lambda t: evaluate(t)[1], ts)
+
+    def skip(ts):
+        return ts, jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), ev_like)
+
+    def one_iter(ts, eval_now):
         ts, met = tr.iteration(ts, seed_index)
         if callback is not None:
             jax.debug.callback(lambda i, m: callback("iter", i, m), seed_index, met)
-        return ts, met
+        ts, ev = jax.lax.cond(eval_now, evaluate, skip, ts)
+        return ts, (met, ev)
 
-    def block(length):
-        def run(ts, _):
-            ts, met = jax.lax.scan(one_iter, ts, None, length)
-            k_eval, key = jax.random.split(ts.key)
-            ev = tr.evaluate(ts.actor_params, k_eval)
-            ev["eval_iteration"] = ts.iteration
-            ev["env_steps"] = ts.iteration * cfg.batch_size
-            if callback is not None:
-                jax.debug.callback(lambda i, m: callback("eval", i, m), seed_index, ev)
-            return ts.replace(key=key), (met, ev)
-        return run
-
-    parts = []
-    if n_blocks:
-        ts, (met, ev) = jax.lax.scan(block(every), ts, None, n_blocks)
-        met = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), met)
-        parts.append((met, ev))
-    if rem:
-        ts, (met_r, ev_r) = block(rem)(ts, None)
-        parts.append((met_r, jax.tree_util.tree_map(lambda b: b[None], ev_r)))
-    met = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *[m for m, _ in parts])
-    ev = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *[e for _, e in parts])
+    ts, (met, ev) = jax.lax.scan(one_iter, ts, jnp.asarray(is_eval))
+    ev = jax.tree_util.tree_map(lambda x: x[eval_at], ev)
     return ts, met, ev
 
 
@@ -225,11 +231,14 @@ def chunk_plan(cfg: Config, start: int = 0) -> List[Tuple[int, int]]:
 
     A chunk is ``cfg.chunk_iterations`` iterations (the whole run when 0): whole evaluation blocks, so
     evaluations fall on the same iterations however the run is cut. Only the last chunk may be
-    shorter (one more compile). ``start`` must be a chunk boundary (a checkpoint's iteration)."""
+    shorter (one more compile); a run of at most ``cfg.chunk_iterations`` iterations is one chunk
+    (its last evaluation block may be partial). ``start`` must be a chunk boundary (a checkpoint's
+    iteration)."""
     n = cfg.num_iterations
     every = min(cfg.eval_every, n)
     size = cfg.chunk_iterations if 0 < cfg.chunk_iterations < n else n
-    size = max(every, size - size % every)
+    if size < n:   # a run that fits one chunk is one chunk, even when n is not a multiple of every
+        size = max(every, size - size % every)
     if start % every and start != n:
         raise ValueError(f"iteration {start} is not a chunk boundary (eval_every={every})")
     plan, it = [], start

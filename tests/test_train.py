@@ -170,3 +170,22 @@ def test_seed_axis_sharded_across_devices_matches_single_device():
     assert res[2]["devices"] == 2 and res[2]["sharded"] == 2
     np.testing.assert_allclose(res[1]["ret"], res[2]["ret"], rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(res[1]["loss"], res[2]["loss"], rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("iters,every,ckpt,start,plan", [
+    (25, 10, None, 0, [(2, 5)]),          # fits the default 50-iteration chunk: one chunk, one compile
+    (50, 10, None, 0, [(5, 0)]),
+    (120, 10, None, 0, [(5, 0), (5, 0), (2, 0)]),
+    (25, 10, 20, 0, [(2, 0), (0, 5)]),    # cut into chunks: whole eval blocks, the last one shorter
+    (25, 10, 20, 20, [(0, 5)]),           # resumed from the checkpoint at 20
+    (25, 10, 0, 0, [(2, 5)]),             # checkpoint_every=0: one chunk
+    (3, 10, None, 0, [(1, 0)]),           # eval_every beyond the run: one block
+])
+def test_chunk_plan(iters, every, ckpt, start, plan):
+    from pemjax.train import chunk_plan
+
+    cfg = load_config("spread", "happo", {"num_envs": 4, "rollout_len": 10, "total_steps": 40 * iters,
+                                          "eval_every": every, "checkpoint_every": ckpt})
+    assert cfg.num_iterations == iters
+    assert chunk_plan(cfg, start) == plan
+    assert sum(b * min(every, iters) + r for b, r in plan) == iters - start
