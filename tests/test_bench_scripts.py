@@ -1,5 +1,5 @@
 """Smoke tests of benchmarks/bench_train.py, bench_env.py, bench_brax_backends.py and the experiment scripts
-(learning_check, mamujoco_study; sar_study's are in test_sar_train.py): bad arguments are one-line errors (exit 2) before
+(learning_check, mamujoco_study, mamujoco_baselines; sar_study's are in test_sar_train.py): bad arguments are one-line errors (exit 2) before
 anything compiles; one minuscule run of each prints its table and writes its JSON (one jit
 compile each, tiny shapes; the MA-MuJoCo one is slow and needs brax)."""
 import dataclasses
@@ -36,6 +36,8 @@ def _load(rel: str):
     ("experiments/mamujoco_study.py", ["--algos", "happo,sac"], "unknown 'sac'"),
     ("experiments/mamujoco_study.py", ["--steps", "lots"], "not a number"),
     ("experiments/mamujoco_study.py", ["--seeds", "-1"], "positive"),
+    ("experiments/mamujoco_baselines.py", ["--envs", "ant_4x2,moon"], "unknown 'moon'"),
+    ("experiments/mamujoco_baselines.py", ["--episodes", "1"], ">= 2"),
     ("benchmarks/bench_env.py", ["--envs", "spread,moon"], "unknown env 'moon'"),
     ("benchmarks/bench_env.py", ["--sizes", "1,x"], "comma-separated integers"),
     ("benchmarks/bench_env.py", ["--suite", "atari"], "invalid choice"),

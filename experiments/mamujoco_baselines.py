@@ -1,0 +1,124 @@
+"""Reference returns of two policies that learn nothing, for reading the MA-MuJoCo study:
+
+    .venv/bin/python experiments/mamujoco_baselines.py [--envs halfcheetah_6x1,ant_4x2] [--episodes 16]
+
+``zero``: every agent sends action 0 (the robot goes limp; on ant it stands and collects brax's
+healthy reward of 1 per step). ``random``: uniform actions in [-1, 1]. Each runs ``--episodes``
+fresh episodes of the task (up to its ``max_steps``, 1000), all (policy, episode) pairs vmapped in
+one compiled call per task. Printed per task and policy: the team return (the sum over agents of
+their rewards: what the trainer's ``eval_return`` reports) and the episode return (team return /
+number of agents = brax's own reward summed over the episode, since every agent gets brax's
+reward: the quantity HARL and MaMuJoCo papers report), each mean ± 95% CI over episodes, and
+the mean episode length. Writes ``experiments/results/mamujoco_baselines.json``. Needs the
+``[brax]`` extra (``make setup-brax``).
+"""
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+from typing import Dict, List, Optional
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import _study  # noqa: E402
+
+POLICIES = ("zero", "random")
+DEFAULT_ENVS = ("halfcheetah_6x1", "ant_4x2")
+
+
+def evaluate(task: str, episodes: int, seed: int = 0) -> Dict[str, Dict[str, np.ndarray]]:
+    """Per-episode team return and length of each policy on ``task``'s first episode per env."""
+    import envs
+    from envs.wrappers import EpisodeStatsWrapper
+
+    env = EpisodeStatsWrapper(envs.make(task))
+
+    def episode(key, random_policy):
+        k_reset, k_run = jax.random.split(key)
+        _, state = env.reset(k_reset)
+
+        def body(carry, k_step):
+            state, seen, ret, length = carry
+            k_act, k_env = jax.random.split(k_step)
+            actions = jnp.where(random_policy, env.sample_actions(k_act), 0.0)
+            _, state, _, _, _, info = env.step(k_env, state, actions)
+            first = info["episode_done"] & ~seen
+            ret = jnp.where(first, info["episode_team_return"], ret)
+            length = jnp.where(first, info["episode_length"], length)
+            return (state, seen | info["episode_done"], ret, length), None
+
+        init = (state, jnp.array(False), jnp.array(0.0), jnp.array(0))
+        (_, seen, ret, length), _ = jax.lax.scan(body, init, jax.random.split(k_run, env.max_steps))
+        return seen, ret, length
+
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(POLICIES) * episodes)
+    flags = jnp.repeat(jnp.array([p == "random" for p in POLICIES]), episodes)
+    seen, ret, length = jax.device_get(jax.jit(jax.vmap(episode))(keys, flags))
+    if not seen.all():   # every episode ends by truncation at max_steps at the latest
+        raise RuntimeError(f"{task}: {int((~seen).sum())} episodes did not end within {env.max_steps} steps")
+    return {p: {"team_return": ret[i * episodes:(i + 1) * episodes],
+                "length": length[i * episodes:(i + 1) * episodes]} for i, p in enumerate(POLICIES)}
+
+
+def parse_args(argv: Optional[List[str]] = None):
+    """The arguments, checked (one-line errors, exit 2) before anything compiles; ``.envs`` a list."""
+    from envs.mamujoco.partitions import TASKS
+
+    p = _study.Parser(_study.failer("mamujoco_baselines"), prog="mamujoco_baselines",
+                      description=__doc__.splitlines()[0])
+    p.add_argument("--envs", default=",".join(DEFAULT_ENVS),
+                   help=f"comma-separated, from: {', '.join(TASKS)} (default {','.join(DEFAULT_ENVS)})")
+    p.add_argument("--episodes", type=int, default=16, help="episodes per policy (default 16)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"),
+                   help="directory for mamujoco_baselines.json (default experiments/results)")
+    a = p.parse_args(argv)
+    tasks = [t.strip() for t in a.envs.split(",") if t.strip()]
+    bad = [t for t in tasks if t not in TASKS]
+    if bad or not tasks:
+        p.error(f"unknown {(bad[0] if bad else a.envs)!r} in --envs; valid: {', '.join(TASKS)}")
+    if a.episodes < 2:
+        p.error(f"--episodes must be >= 2 (a CI needs two); got {a.episodes}")
+    if importlib.util.find_spec("brax") is None:
+        p.error("the MA-MuJoCo tasks need brax, which is not installed: make setup-brax "
+                "(or pip install -e '.[brax]')")
+    a.envs = tasks
+    return a
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    from pemjax.stats import mean_ci95
+
+    a = parse_args(argv)
+    tasks = a.envs
+    import envs
+
+    rows = []
+    print(f"{'task':16s} {'policy':7s} {'team return':>20s} {'episode return':>20s} {'length':>7s}")
+    for task in tasks:
+        n = envs.make(task).num_agents
+        for policy, r in evaluate(task, a.episodes, a.seed).items():
+            team = r["team_return"].astype(np.float64)
+            tm, tc = map(float, mean_ci95(team))
+            em, ec = map(float, mean_ci95(team / n))
+            row = {"env": task, "policy": policy, "agents": n, "episodes": a.episodes,
+                   "team_return_mean": tm, "team_return_ci95": tc,
+                   "episode_return_mean": em, "episode_return_ci95": ec,
+                   "length_mean": float(np.mean(r["length"])), "team_return_per_episode": team.tolist()}
+            rows.append(row)
+            print(f"{task:16s} {policy:7s} {tm:10.1f} ± {tc:7.1f} {em:10.1f} ± {ec:7.1f} {row['length_mean']:7.0f}",
+                  flush=True)
+    out = Path(a.out) / "mamujoco_baselines.json"
+    _study.write_json(out, {"args": {"envs": tasks, "episodes": a.episodes, "seed": a.seed},
+                            "rows": rows})
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
