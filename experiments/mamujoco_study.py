@@ -4,14 +4,17 @@ For every (task, algo) one ``pemjax.runner.run_training`` call trains all seeds 
 under ``runs/mamujoco_study/<time>_<task>_<algo>/``) with the task's defaults from
 ``pemjax/configs/<task>.toml`` (HARL's tuned MA-MuJoCo HAPPO settings, see mamujoco.toml) and only
 the budget changed. Then: a table of the final deterministic evaluation team return (mean ± 95%
-CI over seeds, 8 episodes of 1000 steps per seed), training env-steps/s and compile time;
+CI over seeds, 8 episodes of up to 1000 steps per seed; the team return is the sum over agents of
+their rewards, each agent getting brax's reward, so it is N times brax's episode return, which the
+table shows too), training env-steps/s and compile time;
 ``mamujoco_study.json`` and ``mamujoco_study.png`` (eval return curves, mean ± 95% CI, one panel per
 task). The JSON and PNG are rewritten after every run (``"complete": false`` until the last), so a
 study cut short keeps its finished runs and ``--resume`` runs only the missing ones.
 
 Reference point: HARL reports HAPPO ≈ 7000 on HalfCheetah 2x3 after 10M steps on a GPU (MuJoCo
 physics). This budget is 1% of that on 2 CPU cores and brax's physics, so the numbers say how far
-a CPU hour gets, not where the algorithms end up.
+a CPU hour gets, not where the algorithms end up; experiments/mamujoco_baselines.py gives the
+returns of zero and random actions to read them against.
 
     python experiments/mamujoco_study.py [--steps 1e5] [--seeds 4] [--envs halfcheetah_6x1,ant_4x2]
         [--algos happo,pem_happo,mappo] [--out experiments/results] [--runs runs/mamujoco_study]
@@ -75,13 +78,20 @@ def config_for(env: str, algo: str, steps: int, seeds: int):
 
 
 def results_table(rows: Sequence[Dict[str, Any]]) -> str:
-    lines = ["| task | algo | steps/seed | seeds | final eval return (mean ± 95% CI) | per seed | train env-steps/s "
-             "| compile s | wall s |",
-             "|---|---|---:|---:|---|---|---:|---:|---:|"]
+    """Final eval team return (the sum over agents, what the trainer logs) and the same divided by the
+    number of agents: every agent gets brax's reward, so that is brax's episode return, the quantity
+    MaMuJoCo / HARL results report."""
+    from envs.mamujoco.partitions import TASKS as SPECS
+
+    lines = ["| task | algo | steps/seed | seeds | final eval team return (mean ± 95% CI) | per seed "
+             "| episode return (team / agents) | train env-steps/s | compile s | wall s |",
+             "|---|---|---:|---:|---|---|---|---:|---:|---:|"]
     for r in rows:
         per_seed = ", ".join(f"{v:.0f}" for v in r["final_per_seed"])
+        n = len(SPECS[r["env"]].partition)
         lines.append(f"| {r['env']} | {_study.label(r['algo'])} | {r['steps_per_seed']:,} | {r['seeds']} | "
-                     f"{r['final_mean']:.1f} ± {r['final_ci95']:.1f} | {per_seed} | {r['steps_per_second']:,.0f} | "
+                     f"{r['final_mean']:.1f} ± {r['final_ci95']:.1f} | {per_seed} | "
+                     f"{r['final_mean'] / n:.1f} ± {r['final_ci95'] / n:.1f} | {r['steps_per_second']:,.0f} | "
                      f"{r['compile_s']:.0f} | {r['wall_s']:.0f} |")
     return "\n".join(lines)
 
