@@ -99,7 +99,7 @@ def results_table(rows: Sequence[Dict[str, Any]]) -> str:
 def plot_curves(rows: Sequence[Dict[str, Any]], path: Path) -> None:
     def decorate(ax, task):
         ax.set_title(f"{task} (brax generalized), mean ± 95% CI")
-        ax.set_ylabel("eval team return (1000-step episodes)")
+        ax.set_ylabel("eval team return (sum over agents)")
         ax.legend(loc="upper left", fontsize=8)
 
     _study.plot_panels(rows, "eval_return", decorate, path)
