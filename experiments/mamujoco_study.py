@@ -21,8 +21,9 @@ returns of zero and random actions to read them against.
         [--no-progress] [--resume]
 
 Needs the ``[brax]`` extra (``make setup-brax``). The default budget, 1e5 env steps per seed
-(25 iterations of 20 envs x 200 steps: one chunk, one compile per run), is sized to fit the
-hour the issue allows for the 6 runs on the 2-core development CPU; one iteration of HARL's
+(25 iterations of 20 envs x 200 steps: one chunk, one compile per run), was sized for the hour
+the issue allows for the 6 runs on the 2-core development CPU; they took 1 h 28 min there
+(``--steps 6e4`` would fit the hour). One iteration of HARL's
 HalfCheetah settings is 90 full-batch actor steps (6 agents x 15 epochs) on 4 x 4000 samples, so
 the updates cost about as much as the physics. docs/MAMUJOCO.md has the measured times.
 """
