@@ -8,7 +8,7 @@ except by the extra ``info`` entries. Typical use (statistics outermost)::
 """
 from __future__ import annotations
 
-from typing import Any, Tuple
+from typing import Any, Callable, Dict, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -182,3 +182,33 @@ def wrap_for_training(env: MultiAgentEnv) -> EpisodeStatsWrapper:
 
 __all__ = ["Wrapper", "AutoResetWrapper", "EpisodeStatsWrapper", "EpisodeStatsState",
            "wrap_for_training"]
+
+
+def first_episodes(env, policy: Callable[..., jax.Array], keys: jax.Array, *policy_args) -> Dict[str, jax.Array]:
+    """Run ``policy(key, obs, *args)`` on fresh episodes of ``env``, one per key (each ``policy_args``
+    array has the same leading axis and is vmapped with the keys), for ``env.max_steps`` steps, and
+    return each episode's first-episode statistics of :class:`EpisodeStatsWrapper`: ``done`` (the
+    episode ended within ``max_steps``), ``team_return``, ``length`` and, where the env reports it,
+    ``normalized_return``. Pure and jittable; the callers jit it."""
+    wrapped = EpisodeStatsWrapper(env)
+    info0 = jax.eval_shape(lambda k: wrapped.step(k, wrapped.reset(k)[1], env.sample_actions(k))[-1], keys[0])
+    stats = [k for k in ("team_return", "length", "normalized_return") if f"episode_{k}" in info0]
+
+    def episode(key, *args):
+        k_reset, k_run = jax.random.split(key)
+        obs, state = wrapped.reset(k_reset)
+
+        def body(carry, k_step):
+            obs, state, done, out = carry
+            k_act, k_env = jax.random.split(k_step)
+            obs, state, _, _, _, info = wrapped.step(k_env, state, policy(k_act, obs, *args))
+            first = info["episode_done"] & ~done
+            out = {k: jnp.where(first, info[f"episode_{k}"], v) for k, v in out.items()}
+            return (obs, state, done | info["episode_done"], out), None
+
+        out = {k: jnp.zeros((), info0[f"episode_{k}"].dtype) for k in stats}
+        (_, _, done, out), _ = jax.lax.scan(body, (obs, state, jnp.array(False), out),
+                                            jax.random.split(k_run, env.max_steps))
+        return {"done": done, **out}
+
+    return jax.vmap(episode)(keys, *policy_args)

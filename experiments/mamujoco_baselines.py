@@ -15,7 +15,6 @@ the mean episode length. Writes ``experiments/results/mamujoco_baselines.json``.
 from __future__ import annotations
 
 import importlib.util
-import json
 import sys
 from pathlib import Path
 from typing import Dict, List, Optional
@@ -32,37 +31,22 @@ DEFAULT_ENVS = ("halfcheetah_6x1", "ant_4x2")
 
 
 def evaluate(task: str, episodes: int, seed: int = 0) -> Dict[str, Dict[str, np.ndarray]]:
-    """Per-episode team return and length of each policy on ``task``'s first episode per env."""
+    """Per-episode team return and length of each policy on ``task`` (first episode per env)."""
     import envs
-    from envs.wrappers import EpisodeStatsWrapper
+    from envs.wrappers import first_episodes
 
-    env = EpisodeStatsWrapper(envs.make(task))
+    env = envs.make(task)
 
-    def episode(key, random_policy):
-        k_reset, k_run = jax.random.split(key)
-        _, state = env.reset(k_reset)
-
-        def body(carry, k_step):
-            state, seen, ret, length = carry
-            k_act, k_env = jax.random.split(k_step)
-            actions = jnp.where(random_policy, env.sample_actions(k_act), 0.0)
-            _, state, _, _, _, info = env.step(k_env, state, actions)
-            first = info["episode_done"] & ~seen
-            ret = jnp.where(first, info["episode_team_return"], ret)
-            length = jnp.where(first, info["episode_length"], length)
-            return (state, seen | info["episode_done"], ret, length), None
-
-        init = (state, jnp.array(False), jnp.array(0.0), jnp.array(0))
-        (_, seen, ret, length), _ = jax.lax.scan(body, init, jax.random.split(k_run, env.max_steps))
-        return seen, ret, length
+    def policy(key, obs, random_policy):
+        return jnp.where(random_policy, env.sample_actions(key), 0.0)
 
     keys = jax.random.split(jax.random.PRNGKey(seed), len(POLICIES) * episodes)
     flags = jnp.repeat(jnp.array([p == "random" for p in POLICIES]), episodes)
-    seen, ret, length = jax.device_get(jax.jit(jax.vmap(episode))(keys, flags))
-    if not seen.all():   # every episode ends by truncation at max_steps at the latest
-        raise RuntimeError(f"{task}: {int((~seen).sum())} episodes did not end within {env.max_steps} steps")
-    return {p: {"team_return": ret[i * episodes:(i + 1) * episodes],
-                "length": length[i * episodes:(i + 1) * episodes]} for i, p in enumerate(POLICIES)}
+    r = jax.device_get(jax.jit(lambda ks, fs: first_episodes(env, policy, ks, fs))(keys, flags))
+    if not r["done"].all():   # every episode ends by truncation at max_steps at the latest
+        raise RuntimeError(f"{task}: {int((~r['done']).sum())} episodes did not end within {env.max_steps} steps")
+    return {p: {"team_return": r["team_return"][i * episodes:(i + 1) * episodes],
+                "length": r["length"][i * episodes:(i + 1) * episodes]} for i, p in enumerate(POLICIES)}
 
 
 def parse_args(argv: Optional[List[str]] = None):

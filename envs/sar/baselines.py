@@ -12,42 +12,22 @@ import sys
 from typing import Callable, Dict
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import envs
 from envs.sar.env import SearchAndRescue
 from envs.sar.scripted import scripted_policy
-from envs.wrappers import EpisodeStatsWrapper
+from envs.wrappers import first_episodes
 
 SAR_NAMES = ("sar", "sar_discrete", "sar_swarm")
 
 
 def evaluate(env: SearchAndRescue, policy: Callable, key: jax.Array, episodes: int) -> Dict[str, np.ndarray]:
     """Per-episode normalized and team returns of ``policy(key, obs)`` over fresh episodes."""
-    wrapped = EpisodeStatsWrapper(env)
-
-    def episode(k):
-        k_reset, k_run = jax.random.split(k)
-        obs, state = wrapped.reset(k_reset)
-
-        def body(carry, k_step):
-            obs, state, done, norm, ret = carry
-            k_act, k_env = jax.random.split(k_step)
-            obs, state, _, _, _, info = wrapped.step(k_env, state, policy(k_act, obs))
-            first = info["episode_done"] & ~done
-            norm = jnp.where(first, info["episode_normalized_return"], norm)
-            ret = jnp.where(first, info["episode_team_return"], ret)
-            return (obs, state, done | info["episode_done"], norm, ret), None
-
-        init = (obs, state, jnp.array(False), jnp.array(0.0), jnp.array(0.0))
-        (_, _, done, norm, ret), _ = jax.lax.scan(body, init, jax.random.split(k_run, env.max_steps))
-        return done, norm, ret
-
-    done, norm, ret = jax.device_get(jax.jit(jax.vmap(episode))(jax.random.split(key, episodes)))
-    if not done.all():  # cannot happen: every episode is truncated at max_steps
-        raise RuntimeError(f"{int((~done).sum())} episodes did not end within max_steps={env.max_steps}")
-    return {"normalized_return": norm, "team_return": ret}
+    r = jax.device_get(jax.jit(lambda ks: first_episodes(env, policy, ks))(jax.random.split(key, episodes)))
+    if not r["done"].all():  # cannot happen: every episode is truncated at max_steps
+        raise RuntimeError(f"{int((~r['done']).sum())} episodes did not end within max_steps={env.max_steps}")
+    return {"normalized_return": r["normalized_return"], "team_return": r["team_return"]}
 
 
 def main(argv=None) -> int:
