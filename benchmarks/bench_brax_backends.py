@@ -13,16 +13,15 @@ extra. This is how docs/MAMUJOCO.md chose the default backend.
 """
 from __future__ import annotations
 
-import sys
-from pathlib import Path
 from typing import List, Optional
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_env import ROOT, _Parser, ours  # noqa: E402
+from bench_env import ours  # the sibling script (this script's directory is first on sys.path)
+
+from pemjax.cliutil import OneLineParser
 
 
 def main(argv: Optional[List[str]] = None) -> List[dict]:
-    p = _Parser(prog="bench_brax_backends", description=__doc__.split("\n")[0])
+    p = OneLineParser(prog="bench_brax_backends", description=__doc__.split("\n")[0])
     p.add_argument("--task", default="halfcheetah_6x1", help="an MA-MuJoCo task (default halfcheetah_6x1)")
     p.add_argument("--backends", default="generalized,positional,spring",
                    help="comma-separated brax backends (generalized, positional, spring, mjx)")
@@ -36,7 +35,6 @@ def main(argv: Optional[List[str]] = None) -> List[dict]:
         p.error(f"--sizes must be comma-separated integers; got {args.sizes!r}")
     if any(n < 1 for n in sizes) or args.steps < 1 or args.reps < 1:
         p.error("--sizes, --steps and --reps must be positive")
-    sys.path.insert(0, str(ROOT))
     import importlib.util
 
     from envs.mamujoco.env import BACKENDS

@@ -31,7 +31,8 @@ observation gather, flags) over the physics; it is given per wall second and per
 the process (``time.process_time``, all threads), which does not depend on other load. It writes ``bench_results/bench_mamujoco.json``.
 
 Writes ``bench_results/bench_env.json``. This file imports only jax/numpy at module level so the
-JaxMARL interpreter can run its peer half (``--peer-jaxmarl``) without pemjax's dependencies.
+JaxMARL interpreter can run its peer half (``--peer-jaxmarl``); that half imports pemjax only for
+its argument parser, from the checkout (``PYTHONPATH``).
 """
 from __future__ import annotations
 
@@ -102,7 +103,6 @@ def measure_scan(init: Callable[[jax.Array], Any], step_random: Callable[[jax.Ar
 
 
 def _make_ours(name: str, continuous: bool, **make_kwargs):
-    sys.path.insert(0, str(ROOT))
     import envs
     from envs.registry import valid_kwargs
 
@@ -126,7 +126,6 @@ def ours(name: str, continuous: bool, num_envs: int, steps: int, reps: int, **ma
 
 def brax_peer(task: str, num_envs: int, steps: int, reps: int) -> Dict[str, float]:
     """brax's single-agent env of an MA-MuJoCo task, same backend as ours, brax's training wrappers."""
-    sys.path.insert(0, str(ROOT))
     import brax.envs
     from brax.envs.wrappers.training import AutoResetWrapper as BraxAutoReset, EpisodeWrapper
 
@@ -173,7 +172,9 @@ def jaxmarl_peer(task: str, continuous: bool, sizes: List[int], steps: int, reps
                       "(install it in a separate venv and point the variable at its python)")
     cmd = [python, str(Path(__file__).resolve()), "--peer-jaxmarl", task, "--sizes", ",".join(map(str, sizes)),
            "--steps", str(steps), "--reps", str(reps)] + (["--actions", "continuous"] if continuous else [])
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    # the subprocess imports pemjax only for its argument parser (pemjax.cliutil): from the checkout
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if proc.returncode != 0:
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["(no output)"]
         return None, f"JaxMARL subprocess failed ({python}): {tail[0]}"
@@ -218,13 +219,10 @@ def machine() -> Dict[str, Any]:
             "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()]}
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line on stderr, exit 2
-        self.exit(2, f"bench_env: error: {message} (see --help)\n")
-
-
 def main(argv: Optional[List[str]] = None) -> dict:
-    p = _Parser(description=__doc__.split("\n")[0])
+    from pemjax.cliutil import OneLineParser
+
+    p = OneLineParser(prog="bench_env", description=__doc__.split("\n")[0])
     p.add_argument("--suite", choices=tuple(SUITES), default="default",
                    help="default: spread (with its peers), sar, sar_swarm; mamujoco: every MA-MuJoCo task beside "
                         "brax's single-agent env (needs the [brax] extra). Sets the defaults of --envs, --sizes, "
@@ -266,7 +264,6 @@ def main(argv: Optional[List[str]] = None) -> dict:
         print(json.dumps({"version": importlib.metadata.version("jaxmarl"), "results": res}))
         return res
 
-    sys.path.insert(0, str(ROOT))
     from envs.mamujoco.partitions import TASKS as MAMUJOCO_TASKS
     from envs import registered as registry_names
 
@@ -352,10 +349,9 @@ def main(argv: Optional[List[str]] = None) -> dict:
 
 
 def _write_report(out: Path, report: dict) -> None:
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(out.suffix + ".tmp")
-    tmp.write_text(json.dumps(report, indent=2, default=float))
-    os.replace(tmp, out)  # a killed run leaves the previous report whole
+    from pemjax.atomic import write_json
+
+    write_json(out, report, default=float)  # atomic: a killed run leaves the previous report whole
 
 
 if __name__ == "__main__":

@@ -36,7 +36,6 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))  # run as a script from anywhere, ahead of any stale install
 
 EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
 if __name__ == "__main__" and "--eigen-threads" not in sys.argv and "xla_cpu_multi_thread_eigen" not in \
@@ -50,7 +49,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from pemjax.cliutil import comma_list  # noqa: E402
+from pemjax.atomic import write_json  # noqa: E402
+from pemjax.cliutil import OneLineParser, comma_list, failer  # noqa: E402
 from pemjax.config import ALGOS, ConfigError, load_config, nest, parse_override  # noqa: E402
 from pemjax.train import make_train  # noqa: E402
 
@@ -250,23 +250,23 @@ def time_to_target(config_name: str, algo: str, seeds: int, cap_steps: int, eval
     if stay is not None:
         res.update({"sustained_env_steps": stay["env_steps"],
                     "sustained_wall_s_incl_compile": stay["wall_s_excl_compile"] + compile_s})
-    res["untrained"] = untrained_baseline(train.trainer, cfg.seed)
+    res["untrained"] = untrained_baseline(train.engine, cfg.seed)
     return res
 
 
-def untrained_baseline(trainer, seed: int, episodes: int = 512) -> Dict[str, float]:
+def untrained_baseline(engine, seed: int, episodes: int = 512) -> Dict[str, float]:
     """Deterministic eval team return of freshly initialised actors over many episodes: what the
     target has to be compared with."""
     import dataclasses
-    from pemjax.train import Trainer
+    from pemjax.train import Engine
 
-    tr = Trainer(dataclasses.replace(trainer.cfg, eval_episodes=episodes, seeds=1))
+    big = Engine(dataclasses.replace(engine.cfg, eval_episodes=episodes, seeds=1))
     key = jax.random.PRNGKey(seed)
-    params = tr.init(key).actor_params
-    out = jax.jit(tr.evaluate)(params, jax.random.fold_in(key, 1))
+    params = big.algo.policy_params(big.init(key))
+    out = jax.jit(big.evaluate)(params, jax.random.fold_in(key, 1))
     return {"episodes": episodes, "eval_return_mean": float(out["eval_return"]),
             "eval_return_std": float(out["eval_return_std"]),
-            "se_of_32_episode_mean": float(out["eval_return_std"]) / math.sqrt(trainer.cfg.eval_episodes)}
+            "se_of_32_episode_mean": float(out["eval_return_std"]) / math.sqrt(engine.cfg.eval_episodes)}
 
 
 # ---- report ----------------------------------------------------------------------------------------
@@ -385,9 +385,7 @@ def _finite(x: Any) -> Any:
 
 
 # ---- command line ----------------------------------------------------------------------------------
-def _fail(msg: str) -> None:
-    print(f"bench_train: error: {msg}", file=sys.stderr)
-    sys.exit(2)
+_fail = failer("bench_train")
 
 
 def _list(text: str, flag: str, allowed: Sequence[str]) -> List[str]:
@@ -404,13 +402,8 @@ def _int_list(text: str, flag: str) -> List[int]:
     return vals
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2
-        _fail(f"{message} (see --help)")
-
-
 def parse_args(argv=None) -> argparse.Namespace:
-    p = _Parser(description=__doc__.splitlines()[0])
+    p = OneLineParser(prog="bench_train", description=__doc__.splitlines()[0])
     p.add_argument("--algos", default="pem_happo,mappo", help="comma-separated, from: " + ", ".join(ALGOS))
     p.add_argument("--seeds-list", default=None, help="vmapped seed counts (default 1,8,32; --quick: 1,8)")
     p.add_argument("--configs", default=",".join(CONFIGS), help="comma-separated, from: " + ", ".join(CONFIGS))
@@ -505,13 +498,10 @@ def main(argv=None) -> int:
           f"{load_start} at start, {load_end} at end (1/5/15 min).")
 
     out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     result = {"env": ENV, "machine": info, "load_average_start": load_start, "load_average_end": load_end,
               "args": {k: v for k, v in vars(a).items()}, "configs": {c: CONFIGS[c] for c in a.configs},
               "peers_quoted": {"note": QUOTED, **PEERS}, "throughput": tp, "time_to_target": ttt, "goals": g}
-    tmp = out.with_name(f".{out.name}.tmp")
-    tmp.write_text(json.dumps(_finite(result), indent=2, default=str))
-    os.replace(tmp, out)
+    write_json(out, _finite(result), default=str)
     print(f"wrote {out}")
     return 0
 

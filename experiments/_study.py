@@ -3,18 +3,18 @@ errors, the ``--steps`` / ``--seeds`` checks, one training run summarised as a r
 deterministic-evaluation value over seeds with its 95% CI, the curve, timing), mean ± 95% CI curve
 panels and atomic JSON output.
 
-Import it after the script has put the repository root on ``sys.path`` and set ``XLA_FLAGS``
-(nothing here imports jax or pemjax at module level, so the flag is set before either loads).
+A script imports it as a sibling module (its own directory is first on ``sys.path``) before it
+imports jax or pemjax, so that ``single_threaded_eigen`` can set ``XLA_FLAGS`` first: nothing here
+imports jax or pemjax at module level. Argument errors use ``pemjax.cliutil`` (``failer``,
+``OneLineParser``), which imports neither jax nor the trainer.
 """
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Dict, Optional
+from typing import Any, Callable, Dict
 
 import numpy as np
 
@@ -34,25 +34,6 @@ def single_threaded_eigen() -> None:
     measured as fast. Call before jax creates its CPU client; an explicit XLA_FLAGS setting wins."""
     if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
-
-
-def failer(prog: str) -> Callable[[str], None]:
-    """``fail(message)``: prints ``<prog>: error: <message>`` on stderr and exits 2."""
-    def fail(msg: str) -> None:
-        print(f"{prog}: error: {msg}", file=sys.stderr)
-        sys.exit(2)
-    return fail
-
-
-class Parser(argparse.ArgumentParser):
-    """An ``ArgumentParser`` whose errors are one line and exit 2 through ``fail``."""
-
-    def __init__(self, fail: Callable[[str], None], **kwargs):
-        super().__init__(**kwargs)
-        self._fail = fail
-
-    def error(self, message):
-        self._fail(f"{message} (see --help)")
 
 
 def parse_steps(text: str, fail: Callable[[str], None], flag: str = "--steps", example: str = "8e5") -> int:
@@ -146,7 +127,7 @@ def plot_panels(rows, curve_key: str, decorate: Callable[[Any, str], None], path
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pemjax.runner import save_figure
+    from pemjax.atomic import save_figure
 
     env_names = list(dict.fromkeys(r["env"] for r in rows))
     fig, axes = plt.subplots(1, len(env_names), figsize=(5.5 * len(env_names), 4), dpi=110, squeeze=False)
@@ -158,12 +139,3 @@ def plot_panels(rows, curve_key: str, decorate: Callable[[Any, str], None], path
         decorate(ax, env)
     fig.tight_layout()
     save_figure(fig, path)
-
-
-def write_json(path: Path, obj: Any, default: Optional[Callable] = None) -> None:
-    """Write ``obj`` as JSON atomically (temp file + rename): a killed run leaves the old file whole."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp"
-    tmp.write_text(json.dumps(obj, indent=2, default=default))
-    os.replace(tmp, path)

@@ -19,24 +19,22 @@ import sys
 from pathlib import Path
 from typing import Any, Dict, Sequence
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))  # run as a script from anywhere, ahead of any stale install
-sys.path.insert(0, str(ROOT / "experiments"))
-
-import _study  # noqa: E402
+import _study  # the sibling module: this script's directory is first on sys.path
 
 if __name__ == "__main__":
     _study.single_threaded_eigen()
 
+from pemjax.atomic import write_json  # noqa: E402
+from pemjax.cliutil import OneLineParser, failer  # noqa: E402
 from pemjax.config import load_config  # noqa: E402
 
 #: final eval team return to reach (mean over seeds)
 TARGETS = {"spread": -65.0, "reference": -12.0}
-_fail = _study.failer("learning_check")
+_fail = failer("learning_check")
 
 
 def parse_args(argv=None):
-    p = _study.Parser(_fail, description=__doc__.splitlines()[0])
+    p = OneLineParser(prog="learning_check", description=__doc__.splitlines()[0])
     _study.add_common_arguments(p, "learning_check", "10e6", TARGETS, TARGETS, ("happo", "pem_happo"))
     a = p.parse_args(argv)
     _study.check_common_arguments(a, _fail, TARGETS, example="10e6")
@@ -93,7 +91,7 @@ def main(argv=None) -> int:
     result = {"targets": TARGETS, "args": {"steps": a.steps, "seeds": a.seeds, "envs": a.envs, "algos": a.algos},
               "xla_flags": os.environ.get("XLA_FLAGS", ""),
               "config_note": "continuous actions, HARL's MPE defaults (pemjax/configs/mpe.toml)", "runs": rows}
-    _study.write_json(out_dir / "learning_check.json", result)
+    write_json(out_dir / "learning_check.json", result)
     plot_curves(rows, out_dir / "learning_check.png")
     print(f"wrote {out_dir / 'learning_check.json'} and {out_dir / 'learning_check.png'}")
     return 0

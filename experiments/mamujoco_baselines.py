@@ -19,12 +19,12 @@ import sys
 from pathlib import Path
 from typing import Dict, List, Optional
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-import _study  # noqa: E402
+from pemjax.atomic import write_json
+from pemjax.cliutil import OneLineParser
 
 POLICIES = ("zero", "random")
 DEFAULT_ENVS = ("halfcheetah_6x1", "ant_4x2")
@@ -53,8 +53,7 @@ def parse_args(argv: Optional[List[str]] = None):
     """The arguments, checked (one-line errors, exit 2) before anything compiles; ``.envs`` a list."""
     from envs.mamujoco.partitions import TASKS
 
-    p = _study.Parser(_study.failer("mamujoco_baselines"), prog="mamujoco_baselines",
-                      description=__doc__.splitlines()[0])
+    p = OneLineParser(prog="mamujoco_baselines", description=__doc__.splitlines()[0])
     p.add_argument("--envs", default=",".join(DEFAULT_ENVS),
                    help=f"comma-separated, from: {', '.join(TASKS)} (default {','.join(DEFAULT_ENVS)})")
     p.add_argument("--episodes", type=int, default=16, help="episodes per policy (default 16)")
@@ -98,8 +97,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             print(f"{task:16s} {policy:7s} {tm:10.1f} ± {tc:7.1f} {em:10.1f} ± {ec:7.1f} {row['length_mean']:7.0f}",
                   flush=True)
     out = Path(a.out) / "mamujoco_baselines.json"
-    _study.write_json(out, {"args": {"envs": tasks, "episodes": a.episodes, "seed": a.seed},
-                            "rows": rows})
+    write_json(out, {"args": {"envs": tasks, "episodes": a.episodes, "seed": a.seed}, "rows": rows})
     print(f"wrote {out}")
     return 0
 

@@ -37,15 +37,13 @@ import sys
 from pathlib import Path
 from typing import Any, Dict, Sequence
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))  # run as a script from anywhere, ahead of any stale install
-sys.path.insert(0, str(ROOT / "experiments"))
-
-import _study  # noqa: E402
+import _study  # the sibling module: this script's directory is first on sys.path
 
 if __name__ == "__main__":
     _study.single_threaded_eigen()
 
+from pemjax.atomic import write_json  # noqa: E402
+from pemjax.cliutil import OneLineParser, failer  # noqa: E402
 from pemjax.config import load_config  # noqa: E402
 
 TASKS = ("halfcheetah_6x1", "ant_4x2", "halfcheetah_2x3", "walker2d_2x3", "hopper_3x1", "humanoid_9|8")
@@ -56,11 +54,11 @@ DEFAULT_STEPS = "1e5"
 HARL_REFERENCE = {"task": "HalfCheetah-v2 2x3 (MuJoCo)", "algo": "happo", "return": 7000, "steps": 10_000_000,
                   "source": "HARL (Zhong et al. 2024), MA-MuJoCo results, GPU"}
 
-fail = _study.failer("mamujoco_study")
+fail = failer("mamujoco_study")
 
 
 def parse_args(argv=None):
-    p = _study.Parser(fail, description=__doc__.splitlines()[0])
+    p = OneLineParser(prog="mamujoco_study", description=__doc__.splitlines()[0])
     _study.add_common_arguments(p, "mamujoco_study", DEFAULT_STEPS, TASKS, DEFAULT_ENVS, DEFAULT_ALGOS)
     p.add_argument("--resume", action="store_true",
                    help="keep the (task, algo) runs already in --out's mamujoco_study.json (same --steps and "
@@ -152,7 +150,7 @@ def main(argv=None) -> int:
               f"env-steps/s, compile {r['compile_s']:.0f} s, wall {r['wall_s']:.0f} s", flush=True)
         # after every run, so a study cut short keeps what it finished (--resume continues it)
         complete = all(k in {(x["env"], x["algo"]) for x in rows} for k in a.configs)
-        _study.write_json(json_path, result_json(a, rows, complete))
+        write_json(json_path, result_json(a, rows, complete))
         plot_curves(rows, png_path)
     order = list(a.configs)
     rows = sorted((r for r in rows if (r["env"], r["algo"]) in a.configs), key=lambda r: order.index((r["env"], r["algo"])))
@@ -161,7 +159,7 @@ def main(argv=None) -> int:
     print(f"reference: {HARL_REFERENCE['source']}: HAPPO ≈ {HARL_REFERENCE['return']} on {HARL_REFERENCE['task']} "
           f"after {HARL_REFERENCE['steps']:,} steps; this study ran {a.steps:,} steps per seed "
           f"({a.steps / HARL_REFERENCE['steps']:.1%} of that)")
-    _study.write_json(json_path, result_json(a, rows, True))
+    write_json(json_path, result_json(a, rows, True))
     plot_curves(rows, png_path)
     print(f"wrote {json_path} and {png_path}")
     return 0

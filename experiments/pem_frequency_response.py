@@ -18,9 +18,7 @@ All gains are absolute (per unit input); the plain bonus ``off`` has gain ``c_en
 """
 from __future__ import annotations
 
-import argparse
 import math
-import os
 import sys
 from typing import Dict, Optional, Sequence
 
@@ -29,9 +27,9 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
-# Run as a script from anywhere: make the repository root importable ahead of any stale install.
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from pemjax import entropy_term, pem_gradient, pem_init
+from pemjax.atomic import save_figure
+from pemjax.cliutil import OneLineParser
 
 SCALAR_MODES = {"off": ("off", "paper"), "paper": ("scalar", "paper"), "pnm": ("scalar", "pnm")}
 
@@ -173,13 +171,12 @@ def plot(r: Dict, path: str, extra_betas: Sequence[float] = (0.0, 0.5, 0.99), n_
            title="gradient mode (PNM filter) vs beta; LTI, so rms = in-band")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    fig.set_dpi(110)
+    save_figure(fig, path)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> Dict:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = OneLineParser(prog="pem_frequency_response", description=__doc__.split("\n")[0])
     p.add_argument("--beta", type=float, default=0.9)
     p.add_argument("--beta0", type=float, default=None)
     p.add_argument("--c-entropy", type=float, default=0.01)

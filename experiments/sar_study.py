@@ -25,15 +25,13 @@ import sys
 from pathlib import Path
 from typing import Any, Dict, Sequence
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))  # run as a script from anywhere, ahead of any stale install
-sys.path.insert(0, str(ROOT / "experiments"))
-
-import _study  # noqa: E402
+import _study  # the sibling module: this script's directory is first on sys.path
 
 if __name__ == "__main__":
     _study.single_threaded_eigen()
 
+from pemjax.atomic import write_json  # noqa: E402
+from pemjax.cliutil import OneLineParser, failer  # noqa: E402
 from pemjax.config import load_config  # noqa: E402
 from pemjax.stats import mean_ci95  # noqa: E402
 
@@ -42,11 +40,11 @@ DEFAULT_ALGOS = ("pem_mappo", "mappo", "happo", "pem_happo")
 DEFAULT_STEPS = "8e5"
 #: the goal: PEM+HAPPO's final normalized return on sar, mean over seeds
 GOAL_ENV, GOAL_ALGO, GOAL_MIN = "sar", "pem_happo", 0.8
-fail = _study.failer("sar_study")
+fail = failer("sar_study")
 
 
 def parse_args(argv=None):
-    p = _study.Parser(fail, description=__doc__.splitlines()[0])
+    p = OneLineParser(prog="sar_study", description=__doc__.splitlines()[0])
     _study.add_common_arguments(p, "sar_study", DEFAULT_STEPS, ENVS, ENVS, DEFAULT_ALGOS)
     p.add_argument("--baseline-episodes", type=int, default=256,
                    help="episodes per baseline policy (default 256)")
@@ -155,7 +153,7 @@ def main(argv=None) -> int:
               "xla_flags": os.environ.get("XLA_FLAGS", ""),
               "config_note": "per-env defaults from pemjax/configs/<env>.toml; only total_steps and seeds set here",
               "baselines": base, "runs": rows}
-    _study.write_json(out_dir / "sar_study.json", result)
+    write_json(out_dir / "sar_study.json", result)
     plot_curves(rows, base, out_dir / "sar_study.png")
     print(f"wrote {out_dir / 'sar_study.json'} and {out_dir / 'sar_study.png'}")
     return 0

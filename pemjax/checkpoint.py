@@ -15,12 +15,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
 
 import jax
+
+from pemjax.atomic import write_json
 
 MANIFEST_FORMAT = 1
 KEEP = 2  # newest valid checkpoints kept; older ones are deleted after each save
@@ -44,15 +45,6 @@ def _sha256(path: Path) -> str:
 
 def _hash_tree(root: Path) -> Dict[str, str]:
     return {str(p.relative_to(root)): _sha256(p) for p in sorted(root.rglob("*")) if p.is_file()}
-
-
-def _write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def valid_iterations(ckpt_dir: Path) -> List[int]:
@@ -87,8 +79,9 @@ def save(ckpt_dir: Path, iteration: int, state: Any, meta: Dict[str, Any]) -> Pa
     with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
         ckptr.save(path, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
                                                  meta=ocp.args.JsonSave({**meta, "iteration": int(iteration)})))
-    _write_json_atomic(_manifest_path(ckpt_dir, iteration),
-                       {"format": MANIFEST_FORMAT, "iteration": int(iteration), "files": _hash_tree(path)})
+    write_json(_manifest_path(ckpt_dir, iteration),
+               {"format": MANIFEST_FORMAT, "iteration": int(iteration), "files": _hash_tree(path)},
+               indent=1, sort_keys=True)
     for old in valid_iterations(ckpt_dir)[:-KEEP]:
         _manifest_path(ckpt_dir, old).unlink(missing_ok=True)
         shutil.rmtree(ckpt_dir / str(old), ignore_errors=True)

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from pemjax.checkpoint import CheckpointError
+from pemjax.cliutil import OneLineParser
 from pemjax.config import ALGOS, ConfigError, load_config, nest, parse_override
 
 
@@ -24,10 +25,9 @@ def _steps(text: str) -> int:
     return int(v)
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2 (argparse's default prints usage first)
-        print(f"pemjax: error: {message} (see `python -m pemjax {self.prog.split()[-1]} --help`)", file=sys.stderr)
-        sys.exit(2)
+class _Parser(OneLineParser):
+    def hint(self) -> str:
+        return f"see `python -m pemjax {self.prog.split()[-1]} --help`"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -67,7 +67,7 @@ def _render(args) -> int:
 
     from envs.render import render_episode, rollout_states
     from pemjax.config import config_from_dict
-    from pemjax.train import Trainer
+    from pemjax.train import Engine
 
     run = Path(args.run_dir)
     try:
@@ -79,15 +79,15 @@ def _render(args) -> int:
         raise ConfigError(f"render: {run} holds an unreadable config.json or params.msgpack ({e}); re-run training")
     if not 0 <= args.seed_index < cfg.seeds:
         raise ConfigError(f"render: --seed-index {args.seed_index} is out of range; the run has {cfg.seeds} seeds")
-    tr = Trainer(cfg)
+    engine = Engine(cfg)
     params = jax.tree_util.tree_map(lambda x: x[args.seed_index], raw["actor"])
 
     def policy(key, obs):
-        return tr.actors.act(None, params, obs[None], deterministic=True)[0][0]
+        return engine.algo.policy(params, obs[None], None)[0]
 
-    states = rollout_states(tr.env, jax.random.PRNGKey(args.episode_seed), policy)
+    states = rollout_states(engine.env, jax.random.PRNGKey(args.episode_seed), policy)
     out = Path(args.out) if args.out else run / "episode.gif"
-    render_episode(tr.env.unwrapped, states, out, title=f"{cfg.env} / {cfg.algo}")
+    render_episode(engine.env.unwrapped, states, out, title=f"{cfg.env} / {cfg.algo}")
     print(f"wrote {out}")
     return 0
 
@@ -134,7 +134,7 @@ def _resume_config(args, flat: dict):
     return saved
 
 
-def _train(args) -> int:
+def _train(args, **run_kwargs) -> int:
     flat = _overrides(args)
     if args.resume:
         cfg = _resume_config(args, flat)
@@ -146,7 +146,7 @@ def _train(args) -> int:
     from pemjax.runner import NonFiniteError, run_training
     try:
         res = run_training(cfg, out_root=Path(args.out), progress=not args.no_progress, plot=not args.no_plot,
-                           resume=Path(args.resume) if args.resume else None)
+                           resume=Path(args.resume) if args.resume else None, **run_kwargs)
     except NonFiniteError as e:
         print(f"pemjax: error: {e}", file=sys.stderr)
         return 3
@@ -164,11 +164,13 @@ def _train(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
+def main(argv=None, **run_kwargs) -> int:
+    """``run_kwargs`` (``events``, ``wrap_step``) go to ``pemjax.runner.run_training`` for
+    ``train``: the extension points a program that drives the CLI can hook into."""
     args = build_parser().parse_args(argv)
     try:
         if args.command == "train":
-            return _train(args)
+            return _train(args, **run_kwargs)
         if args.command == "render":
             return _render(args)
     except (ConfigError, CheckpointError) as e:

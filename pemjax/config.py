@@ -14,11 +14,11 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Tuple
 
-from pemjax.pem import PEM_MODES, PEM_ROLES  # one definition, in the PEM module
+from pemjax.algorithms import ALGOS  # one definition each: the algorithm families' names
+from pemjax.pem import PEM_MODES, PEM_ROLES  # and the PEM module's modes and roles
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 
-ALGOS = ("happo", "haa2c", "mappo", "pem_happo", "pem_haa2c", "pem_mappo")
 ACTIVATIONS = ("relu", "tanh")
 
 
@@ -87,10 +87,6 @@ class Config:
     #: after each. A multiple of eval_every; 0 = the whole run in one chunk, no checkpoints;
     #: None (default) = the multiple of eval_every nearest to 50
     checkpoint_every: Optional[int] = None
-    #: fault injection for tests of the NaN guard: make the advantages NaN at this iteration
-    #: (1-based) for seed index fault_nan_seed. 0 = off (the default; nothing is traced)
-    fault_nan_iteration: int = 0
-    fault_nan_seed: int = 0
     pem: PEMConfig = field(default_factory=PEMConfig)
 
     # ---- derived ---------------------------------------------------------------------------
@@ -266,10 +262,6 @@ def validate(cfg: Config) -> Config:
     if cfg.checkpoint_every is not None and (cfg.checkpoint_every < 0 or cfg.checkpoint_every % cfg.eval_every):
         _fail("checkpoint_every", cfg.checkpoint_every,
               f"must be 0 (no checkpoints) or a positive multiple of eval_every={cfg.eval_every}")
-    if cfg.fault_nan_iteration < 0:
-        _fail("fault_nan_iteration", cfg.fault_nan_iteration, "must be 0 (off) or an iteration >= 1")
-    if not 0 <= cfg.fault_nan_seed < cfg.seeds:
-        _fail("fault_nan_seed", cfg.fault_nan_seed, f"must be a seed index in [0, {cfg.seeds})")
     if cfg.num_iterations * cfg.batch_size >= 2**31:  # step counters are int32 on device
         _fail("total_steps", cfg.total_steps, "must stay below 2**31 env steps per seed (int32 counters)")
     if cfg.batch_size % cfg.num_minibatch:

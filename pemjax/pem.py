@@ -1,7 +1,7 @@
 """Policy Entropy Manipulation (PEM): the entropy channel of the actor objective.
 
-This module is the contract of ``/work/shared/PEM_SPEC.md`` (paper Sections 4.1-4.3 and
-Algorithm 1; Xie et al. 2021 for positive-negative momentum). Three modes (config ``pem.mode``):
+This module implements the contract stated in docs/PEM.md, "The contract" (paper Sections
+4.1-4.3 and Algorithm 1; Xie et al. 2021 for positive-negative momentum). Three modes (config ``pem.mode``):
 
 - ``off``      plain bonus ``c_entropy * H_t`` (paper Eq. 1)             -> :func:`entropy_term`
 - ``scalar``   Eq. 11-15: a scalar filter of entropy increments          -> :func:`pem_update`
@@ -125,7 +125,7 @@ def pem_update(
     roles: str = "paper",
     coef: Any = 1.0,
 ) -> Tuple[Array, PEMState]:
-    """One scalar-mode PEM step (spec "scalar"): returns ``(term, new_state)``.
+    """One scalar-mode PEM step (docs/PEM.md, "scalar"): returns ``(term, new_state)``.
 
     ``entropy`` is ``H_t``, the differentiable minibatch-mean entropy, shaped like ``state.t``
     (``()`` for one agent). The actor objective to *maximise* is ``L_clip + term``.
@@ -218,7 +218,7 @@ def pem_gradient(
     c_entropy: float = 0.01,
     coef: float = 1.0,
 ) -> optax.GradientTransformation:
-    """Positive-negative momentum on the entropy-gradient channel (spec "gradient").
+    """Positive-negative momentum on the entropy-gradient channel (docs/PEM.md, "gradient").
 
     ``update(g_t, state)`` takes ``g_t = grad_theta H_t`` (any pytree) and returns
     ``coef * d_t`` where, with ``p`` the buffer of ``t``'s parity (updated at every ``t``,

@@ -1,23 +1,16 @@
-"""Across-seed statistics: mean and a Student-t 95% confidence interval."""
+"""Across-seed statistics: mean and a Student-t 95% confidence interval (``scipy.stats``)."""
 from __future__ import annotations
 
 import math
 from typing import Tuple
 
 import numpy as np
-
-# two-sided 95% Student-t critical values t_{0.975, df}, df = 1..30 (standard tables)
-_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
-         2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
-         2.052, 2.048, 2.045, 2.042)
+from scipy import stats
 
 
 def t_critical_95(df: int) -> float:
-    if df < 1:
-        return float("nan")
-    if df <= len(_T975):
-        return _T975[df - 1]
-    return 1.960 + 2.4 / df  # within 1e-3 of the exact value for df > 30
+    """Two-sided 95% Student-t critical value ``t_{0.975, df}`` (NaN for df < 1)."""
+    return float(stats.t.ppf(0.975, df)) if df >= 1 else float("nan")
 
 
 def mean_ci95(x, axis: int = 0) -> Tuple[np.ndarray, np.ndarray]:

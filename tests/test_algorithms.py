@@ -119,27 +119,30 @@ def test_sequential_update_matches_python_loop():
     new_params, _, pem_state, met = jax.jit(upd.sequential)(k_upd, params, opt, upd.init_pem(params), obs,
                                                            actions, old_logp, adv)
 
-    # reference: plain Python loop over the same agent order
+    # reference: plain Python loop over the same agent order; one agent's step written out by hand
+    # (jitted once: every agent's padded inputs have the same shapes)
+    @jax.jit
+    def agent_step(p, o, x, a, old, im, am, factor):
+        def loss(p):
+            out, std = policy.apply(p, x, im)
+            lp = policy.log_prob(a, out, std, am)
+            r = jnp.exp(lp - old)
+            l_clip = jnp.mean(factor * jnp.minimum(r * adv, jnp.clip(r, 0.8, 1.2) * adv))
+            return -(l_clip + cfg.entropy_coef * jnp.mean(policy.entropy(out, std, am)))
+
+        u, _ = tx.update(jax.grad(loss)(p), o, p)
+        p = optax.apply_updates(p, u)
+        out, std = policy.apply(p, x, im)
+        return p, factor * jnp.exp(policy.log_prob(a, out, std, am) - old)
+
     order = np.asarray(jax.random.permutation(jax.random.split(k_upd)[0], n))
     ref = jax.tree_util.tree_map(np.array, params)
     factor = jnp.ones((B,))
     for agent in order:
         p = jax.tree_util.tree_map(lambda v: jnp.asarray(v[agent]), ref)
         o = jax.tree_util.tree_map(lambda v: v[agent], opt)
-        im, am = jnp.asarray(actors.obs_mask[agent]), jnp.asarray(actors.action_mask[agent])
-
-        def loss(p):
-            out, std = policy.apply(p, obs[:, agent], im)
-            lp = policy.log_prob(actions[:, agent], out, std, am)
-            r = jnp.exp(lp - old_logp[:, agent])
-            l_clip = jnp.mean(factor * jnp.minimum(r * adv, jnp.clip(r, 0.8, 1.2) * adv))
-            return -(l_clip + cfg.entropy_coef * jnp.mean(policy.entropy(out, std, am)))
-
-        g = jax.grad(loss)(p)
-        u, _ = tx.update(g, o, p)
-        p = optax.apply_updates(p, u)
-        out, std = policy.apply(p, obs[:, agent], im)
-        factor = factor * jnp.exp(policy.log_prob(actions[:, agent], out, std, am) - old_logp[:, agent])
+        p, factor = agent_step(p, o, obs[:, agent], actions[:, agent], old_logp[:, agent],
+                               jnp.asarray(actors.obs_mask[agent]), jnp.asarray(actors.action_mask[agent]), factor)
         for leaf_ref, leaf_new in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(p)):
             leaf_ref[agent] = np.asarray(leaf_new)
     for a, b in zip(jax.tree_util.tree_leaves(new_params), jax.tree_util.tree_leaves(ref)):

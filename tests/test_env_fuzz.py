@@ -5,7 +5,7 @@ keyword) is rolled out for about 2.5 episodes in 8 parallel copies under ``AutoR
 with actions mixing in-range values, NaN, +-inf, huge and subnormal floats, or out-of-range ints.
 The rollout is compiled once per env: every hypothesis example has the same shapes.
 
-What must hold (envs/core.py, the env modules, SAR_SPEC.md "Must hold"):
+What must hold (envs/core.py, the env modules, docs/SAR.md "The task", invariants):
 
 - all observations, rewards, global states and float info entries finite; flags bool and shared
   by the team; observation padding zero; ``obs == observe(state)`` (to rounding);
@@ -41,6 +41,9 @@ from envs.mpe.spread import SimpleSpread
 from envs.registry import valid_kwargs
 from envs.sar import SearchAndRescue
 from envs.wrappers import AutoResetWrapper
+
+# long rollouts: their time is spent running, not compiling (tests/conftest.py)
+pytestmark = pytest.mark.optimized
 
 B = 8  # parallel environments per rollout
 # variants whose rollout compiles and runs in a few seconds (about 4 s for MPE, 9 s for SAR, CPU

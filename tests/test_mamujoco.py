@@ -290,10 +290,10 @@ def test_every_algorithm_traces_on_mamujoco():
     """A training iteration (rollout, GAE, actor and critic updates) traces for every algorithm on
     a task whose agents have different observation sizes, with per-agent shapes."""
     from pemjax.config import ALGOS, load_config
-    from pemjax.train import Trainer
+    from pemjax.train import Engine
 
     for algo in ALGOS:
-        tr = Trainer(load_config("hopper_3x1", algo, TINY))
+        tr = Engine(load_config("hopper_3x1", algo, TINY)).algo
         ts = jax.eval_shape(tr.init, jax.random.PRNGKey(0))
         ts, met = jax.eval_shape(tr.iteration, ts)
         assert met["entropy_per_agent"].shape == (3,), algo

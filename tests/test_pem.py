@@ -1,8 +1,9 @@
-"""PEM (pemjax/pem.py) against the identities of PEM_SPEC.md and loops written from its text.
+"""PEM (pemjax/pem.py) against the identities of its contract (docs/PEM.md, "The contract") and
+loops written from the contract's text.
 
-The references below are plain Python written from the spec, not from the implementation: the
-scalar references use the closed sums of paper Eq. 12 (and the PNM analogue with beta^2 per
-same-parity step), the gradient reference the spec's recursion.
+The references below are plain Python written from the contract, not from the implementation:
+the scalar references use the closed sums of paper Eq. 12 (and the PNM analogue with beta^2 per
+same-parity step), the gradient reference the contract's recursion.
 """
 from __future__ import annotations
 

@@ -4,7 +4,12 @@ good checkpoint intact, damaged run directories give one-line errors, writes are
 
 Training happens in subprocesses (a real SIGKILL needs its own process); one small config, whose
 chunks all have one shape, so each process compiles one chunk. The kill chain shares a persistent
-compilation cache; the two uninterrupted runs compile independently (separate caches)."""
+compilation cache; the two uninterrupted runs compile independently (separate caches).
+
+Faults are injected through the extension points the host loop and the engine offer, never by
+production code reading a test switch: the kill is an ``events`` callback of ``run_training``
+(passed through ``pemjax.cli.main``) that SIGKILLs its own process, the NaN a ``wrap_step`` that
+poisons one seed's actor parameters before one iteration."""
 import json
 import os
 import shutil
@@ -16,9 +21,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import production_env
 from pemjax import checkpoint as ckpt
+from pemjax.atomic import atomic_write
 from pemjax.cli import main as cli_main
-from pemjax.runner import MetricsLog, atomic_write
+from pemjax.metrics_log import MetricsLog
 
 ROOT = Path(__file__).resolve().parents[1]
 # happo: the sequential update draws a fresh agent permutation per iteration from the carried key,
@@ -26,18 +33,42 @@ ROOT = Path(__file__).resolve().parents[1]
 SMALL = {"num_envs": 4, "rollout_len": 10, "eval_every": 2, "eval_episodes": 2, "hidden": [16],
          "ppo_epoch": 2, "num_minibatch": 2, "critic_epoch": 1, "checkpoint_every": 2}
 ARGS = ["train", "--env", "spread", "--algo", "pem_happo", "--seeds", "2", "--steps", "240", "--no-progress",
-        "--no-plot", *[f"--set={k}={json.dumps(v)}" for k, v in SMALL.items()]]
+        *[f"--set={k}={json.dumps(v)}" for k, v in SMALL.items()]]
 
 
-def _train(out: Path, cache: Path, *extra, kill: str = "", resume: Path = None):
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(cache),
+# The CLI with a host-loop event that SIGKILLs the process at "<event>:<chunk>" (argv[1], or "" for
+# none): "metrics" = after the chunk's metrics are written, before its checkpoint; "checkpoint" =
+# right after its checkpoint.
+_KILLABLE_CLI = r"""
+import os, signal, sys
+from pemjax.cli import main
+at = sys.argv[1]
+def kill(event, chunk):
+    if f"{event}:{chunk}" == at:
+        os.kill(os.getpid(), signal.SIGKILL)
+sys.exit(main(sys.argv[2:], events=[kill]))
+"""
+
+
+def _start(out: Path, cache: Path, *extra, kill: str = "", resume: Path = None, plot: bool = False):
+    """Start one training process (``.communicate()`` waits for it)."""
+    # XLA at its default optimisation level (tests/conftest.py lowers it for the rest of the suite):
+    # determinism and bitwise resume are promises about production runs
+    env = {**production_env(), "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(cache),
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
-    env.pop("PEMJAX_TEST_KILL", None)
-    if kill:
-        env["PEMJAX_TEST_KILL"] = kill
-    argv = ARGS + ["--out", str(out)] + list(extra) + (["--resume", str(resume)] if resume else [])
-    return subprocess.run([sys.executable, "-m", "pemjax", *argv], capture_output=True, text=True, env=env,
-                          cwd=ROOT, timeout=900)
+    argv = (ARGS + ["--out", str(out)] + list(extra) + ([] if plot else ["--no-plot"])
+            + (["--resume", str(resume)] if resume else []))
+    return subprocess.Popen([sys.executable, "-c", _KILLABLE_CLI, kill, *argv], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+
+
+def _wait(proc, timeout: float = 900) -> subprocess.CompletedProcess:
+    out, err = proc.communicate(timeout=timeout)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def _train(*args, **kwargs) -> subprocess.CompletedProcess:
+    return _wait(_start(*args, **kwargs))
 
 
 def _only_run(root: Path) -> Path:
@@ -49,10 +80,12 @@ def _only_run(root: Path) -> Path:
 def runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("reliability")
     out = {}
-    for name in ("a", "b"):   # two independent processes, separate compilation caches
-        p = _train(tmp / name, tmp / f"cache_{name}")
-        assert p.returncode == 0, p.stderr[-3000:]
-        out[name] = _only_run(tmp / name)
+    # two independent processes with separate compilation caches (each compiles on its own): "a",
+    # then "b" side by side with the kill chain, which reuses a's cache
+    p = _train(tmp / "a", tmp / "cache_a", plot=True)
+    assert p.returncode == 0, p.stderr[-3000:]
+    out["a"], out["a_stdout"] = _only_run(tmp / "a"), p.stdout
+    b = _start(tmp / "b", tmp / "cache_b")
     # the kill chain: die after chunk 2's metrics but before its checkpoint; resume and die right
     # after the resumed process's first checkpoint; resume to the end
     k = tmp / "k"
@@ -71,6 +104,9 @@ def runs(tmp_path_factory):
     assert p.returncode == 0, p.stderr[-3000:]
     out["resume_line"] = p.stdout.strip().splitlines()[-1]
     out["k"] = run
+    p = _wait(b)
+    assert p.returncode == 0, p.stderr[-3000:]
+    out["b"] = _only_run(tmp / "b")
     return out
 
 
@@ -99,6 +135,28 @@ def test_two_processes_identical(runs):
     assert (a / "metrics.jsonl").read_bytes() == (b / "metrics.jsonl").read_bytes()
     for f in ("config.json",):
         assert (a / f).read_text() == (b / f).read_text()
+
+
+def test_cli_writes_run_directory(runs):
+    """The uninterrupted CLI run: its last stdout line and every file of its run directory."""
+    last = runs["a_stdout"].strip().splitlines()[-1]
+    assert last.startswith("done: spread/pem_happo 2 seeds") and "final eval team return" in last
+    run = runs["a"]
+    assert run.name.endswith("_spread_pem_happo")
+    for f in ("config.json", "metrics.jsonl", "summary.json", "params.msgpack", "curve.png"):
+        assert (run / f).stat().st_size > 0, f
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["algo"] == "pem_happo" and cfg["pem"]["mode"] == "scalar" and cfg["total_steps"] == 240
+    rows = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+    assert sorted((r["iteration"], r["seed"]) for r in rows) == [(i, s) for i in range(1, 7) for s in (0, 1)]
+    assert all(("eval_return" in r) == (r["iteration"] % 2 == 0) for r in rows)   # eval_every = 2
+    s = json.loads((run / "summary.json").read_text())
+    for k in ("env", "algo", "seeds", "total_steps", "final_eval_return_mean", "final_eval_return_std",
+              "wall_time_s", "steps_per_second"):
+        assert k in s, k
+    assert s["seeds"] == 2 and s["total_steps"] == 240 and s["chunks"] == 3
+    finals = [r["eval_return"] for r in rows if r["iteration"] == 6]
+    assert s["final_eval_return_mean"] == pytest.approx(np.mean(finals), rel=1e-5)
 
 
 def _copy(src: Path, dst: Path) -> Path:
@@ -177,11 +235,24 @@ def test_resume_agreeing_options_are_accepted_and_missing_dir_refused(runs, tmp_
     assert "does not exist" in err and not (tmp_path / "nope").exists()
 
 
+def _nan_actor_before(iteration: int, seed: int):
+    """A ``wrap_step``: seed ``seed``'s actor parameters become NaN just before iteration
+    ``iteration`` (1-based), so that iteration's rollout, losses and gradients are NaN."""
+    import jax
+    import jax.numpy as jnp
+
+    def wrap(step):
+        def poisoned(state, seed_index):
+            hit = jnp.logical_and(state.iteration + 1 == iteration, seed_index == seed)
+            bad = jax.tree_util.tree_map(lambda p: jnp.where(hit, jnp.nan, p), state.actor_params)
+            return step(state.replace(actor_params=bad), seed_index)
+        return poisoned
+    return wrap
+
+
 def test_nan_guard_stops_at_injected_iteration_last_checkpoint_intact(tmp_path, capsys):
-    # NaN advantages at iteration 3 for seed 1: losses and gradients become NaN in chunk 2
-    argv = ARGS + [
-        "--set", "fault_nan_iteration=3", "--set", "fault_nan_seed=1", "--out", str(tmp_path)]
-    rc = cli_main(argv)
+    # NaN actor parameters at iteration 3 for seed 1: losses and gradients become NaN in chunk 2
+    rc = cli_main(ARGS + ["--out", str(tmp_path)], wrap_step=_nan_actor_before(3, seed=1))
     err = capsys.readouterr().err.strip()
     assert rc == 3, err
     assert len(err.splitlines()) == 1 and "non-finite actor_objective at iteration 3, seed 1" in err, err
@@ -195,9 +266,9 @@ def test_nan_guard_stops_at_injected_iteration_last_checkpoint_intact(tmp_path, 
     import jax
 
     from pemjax.config import config_from_dict
-    from pemjax.train import ChunkedTrain
+    from pemjax.train import CompiledChunks, Engine
     cfg = config_from_dict(json.loads((run / "config.json").read_text()))
-    ch = ChunkedTrain(cfg)
+    ch = CompiledChunks(Engine(cfg))
     target = ckpt.abstract_like(jax.eval_shape(ch.init, jax.random.split(jax.random.PRNGKey(0), 2)))
     ts, meta = ckpt.restore(run / "checkpoints", 2, target)
     assert meta["iteration"] == 2 and np.asarray(ts.iteration).tolist() == [2, 2]
@@ -219,7 +290,7 @@ def test_atomic_write_crash_leaves_old_file(tmp_path, monkeypatch):
 def test_metrics_append_crash_leaves_old_file(tmp_path, monkeypatch):
     from pemjax.config import load_config
     cfg = load_config("spread", "happo", {**SMALL, "seeds": 1, "total_steps": 80})
-    log = MetricsLog(tmp_path / "metrics.jsonl", cfg)
+    log = MetricsLog(tmp_path / "metrics.jsonl", cfg.seeds)
     met = {"iteration": np.array([[1, 2]]), "critic_loss": np.array([[0.5, 0.25]])}
     ev = {"eval_iteration": np.array([[2]]), "eval_return": np.array([[-50.0]]), "env_steps": np.array([[80]])}
     log.append(met, ev)
@@ -237,15 +308,15 @@ def test_checkpoint_crash_before_manifest_keeps_previous(tmp_path, monkeypatch):
     import jax.numpy as jnp
     state = {"w": jnp.arange(6.0).reshape(2, 3), "k": jnp.zeros((2,), jnp.uint32)}
     ckpt.save(tmp_path, 2, state, {"note": "first"})
-    real = ckpt._write_json_atomic
-    monkeypatch.setattr(ckpt, "_write_json_atomic", lambda *a, **k: (_ for _ in ()).throw(OSError("crash")))
+    real = ckpt.write_json
+    monkeypatch.setattr(ckpt, "write_json", lambda *a, **k: (_ for _ in ()).throw(OSError("crash")))
     with pytest.raises(OSError):
         ckpt.save(tmp_path, 4, {"w": state["w"] + 1, "k": state["k"]}, {})
     assert (tmp_path / "4").is_dir() and ckpt.latest(tmp_path) == 2   # no manifest: does not count
     got, meta = ckpt.restore(tmp_path, 2, ckpt.abstract_like(state))
     np.testing.assert_array_equal(np.asarray(got["w"]), np.asarray(state["w"]))
     assert meta == {"note": "first", "iteration": 2}
-    monkeypatch.setattr(ckpt, "_write_json_atomic", real)
+    monkeypatch.setattr(ckpt, "write_json", real)
     ckpt.save(tmp_path, 4, {"w": state["w"] + 1, "k": state["k"]}, {})   # the leftover is replaced
     assert ckpt.valid_iterations(tmp_path) == [2, 4]
     got, _ = ckpt.restore(tmp_path, 4, ckpt.abstract_like(state))

@@ -1,6 +1,7 @@
-"""Swarm search and rescue (envs/sar) against SAR_SPEC.md's "Must hold" list and a numpy reference.
+"""Swarm search and rescue (envs/sar) against its contract (docs/SAR.md, "The task": the rules and
+the invariants) and a numpy reference.
 
-The reference step below is written from the spec's rules with plain loops, independently of the
+The reference step below is written from the contract's rules with plain loops, independently of the
 vectorised JAX code; hand-built states make every rule fire at least once.
 """
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """SAR through the whole trainer: configs resolve, training runs for every algorithm family,
 and padding heterogeneous agents changes nothing.
 
-Padding checks go through the trainer's own ``ActorSet`` / ``ActorUpdate`` (built by ``Trainer``
-from the real SAR masks) and compare against a float64 numpy forward pass that sees only each
+Padding checks go through the trainer's own ``ActorSet`` / ``ActorUpdate`` (built by the
+on-policy family ``Engine(cfg).algo`` from the real SAR masks) and compare against a float64 numpy forward pass that sees only each
 agent's *unpadded* slice: its real observation entries (plus the one-hot id on MAPPO's shared
 path), its real action dimensions / valid actions. Garbage written into padded observation and
 action entries must leave log-probs, entropies, the HAPPO factor M, the PEM state and term and
@@ -19,7 +19,7 @@ import pytest
 
 from pemjax.algorithms.losses import happo_actor_objective
 from pemjax.config import ALGOS, load_config
-from pemjax.train import Trainer
+from pemjax.train import Engine
 
 SAR_ENVS = ("sar", "sar_discrete")
 # tiny network and batch, 2 iterations = one evaluation block (no remainder block to compile);
@@ -88,7 +88,7 @@ def test_every_algorithm_traces_on_sar(env):
     (rollout, GAE, actor and critic updates) traces for every algorithm, with per-agent shapes."""
     n_agents = 16 if env == "sar_swarm" else 4
     for algo in ALGOS:
-        tr = Trainer(load_config(env, algo, TINY))
+        tr = Engine(load_config(env, algo, TINY)).algo
         ts = jax.eval_shape(tr.init, jax.random.PRNGKey(0))
         ts, met = jax.eval_shape(tr.iteration, ts)
         assert met["entropy_per_agent"].shape == (n_agents,), algo
@@ -178,7 +178,7 @@ def _garbage(rng, x, mask):
 
 
 def _trainer(env, algo, **over):
-    return Trainer(load_config(env, algo, {"hidden": [16, 16], "ppo_epoch": 1, "num_minibatch": 1, **over}))
+    return Engine(load_config(env, algo, {"hidden": [16, 16], "ppo_epoch": 1, "num_minibatch": 1, **over})).algo
 
 
 @pytest.mark.parametrize("env,algo", [(e, a) for e in SAR_ENVS for a in ("pem_happo", "pem_mappo")])

@@ -1,5 +1,6 @@
 """End-to-end trainer checks on tiny configs (few compiles): all algorithms run, determinism,
-seed independence, metrics shapes, CLI outputs and bad-input handling, multi-device sharding."""
+seed independence, metrics shapes, CLI bad-input handling, multi-device sharding, chunk plans.
+(The CLI's run directory is checked on the reliability tests' uninterrupted run.)"""
 import json
 import os
 import subprocess
@@ -85,7 +86,7 @@ def test_train_runs_deterministic_and_seeds_differ(algo, extra):
     (["--steps", "3e9"], "2**31"),
     (["--set", "checkpoint_every=3"], "multiple of eval_every=10"),
     (["--set", "checkpoint_every=-10"], "multiple of eval_every"),
-    (["--set", "fault_nan_seed=5"], "seed index"),
+    (["--set", "fault_nan_seed=5"], "unknown key"),   # fault injection is the tests' wrap_step, not a key
     (["--set", "use_huber=maybe"], "true or false"),
     (["--set", "eval_episodes=0"], "positive"),
     (["--set", "num_envs=0"], "positive"),
@@ -119,35 +120,10 @@ def test_config_errors_are_config_errors():
     assert load_config("spread", "happo").pem.mode == "off"
 
 
-def test_cli_writes_run_directory(tmp_path, capsys):
-    over = [f"--set={k}={json.dumps(v)}" for k, v in TINY.items() if k != "total_steps"]
-    rc = cli_main(["train", "--env", "spread", "--algo", "pem_happo", "--seeds", "2", "--steps", "120",
-                   "--out", str(tmp_path), "--no-progress", *over])
-    assert rc == 0
-    last = capsys.readouterr().out.strip().splitlines()[-1]
-    assert last.startswith("done: spread/pem_happo 2 seeds") and "final eval team return" in last
-    (run,) = list(tmp_path.iterdir())
-    assert run.name.endswith("_spread_pem_happo")
-    for f in ("config.json", "metrics.jsonl", "summary.json", "params.msgpack", "curve.png"):
-        assert (run / f).stat().st_size > 0, f
-    cfg = json.loads((run / "config.json").read_text())
-    assert cfg["algo"] == "pem_happo" and cfg["pem"]["mode"] == "scalar" and cfg["total_steps"] == 120
-    rows = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
-    assert sorted((r["iteration"], r["seed"]) for r in rows) == [(i, s) for i in (1, 2, 3) for s in (0, 1)]
-    assert all("eval_return" in r for r in rows if r["iteration"] in (2, 3))
-    s = json.loads((run / "summary.json").read_text())
-    for k in ("env", "algo", "seeds", "total_steps", "final_eval_return_mean", "final_eval_return_std",
-              "wall_time_s", "steps_per_second"):
-        assert k in s, k
-    assert s["seeds"] == 2 and s["total_steps"] == 120
-    finals = [r["eval_return"] for r in rows if r["iteration"] == 3]
-    assert s["final_eval_return_mean"] == pytest.approx(np.mean(finals), rel=1e-5)
-
-
 _SHARD_SCRIPT = r"""
 import json, sys, jax, numpy as np
 from pemjax.config import load_config
-from pemjax.runner import seed_keys
+from pemjax.devices import seed_keys
 from pemjax.train import make_train
 cfg = load_config("spread", "happo", json.loads(sys.argv[1]))
 keys = seed_keys(cfg)
@@ -160,13 +136,17 @@ print(json.dumps({"devices": jax.device_count(), "sharded": len(keys.sharding.de
 
 def test_seed_axis_sharded_across_devices_matches_single_device():
     over = json.dumps({**TINY, "seeds": 2, "total_steps": 40})
+    procs = {}
+    for n in (1, 2):   # side by side: two independent processes
+        flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={n}".strip()
+        env = {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
+        procs[n] = subprocess.Popen([sys.executable, "-c", _SHARD_SCRIPT, over], stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
     res = {}
-    for n in (1, 2):
-        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n}", "JAX_PLATFORMS": "cpu"}
-        p = subprocess.run([sys.executable, "-c", _SHARD_SCRIPT, over], capture_output=True, text=True, env=env,
-                           cwd=ROOT, timeout=600)
-        assert p.returncode == 0, p.stderr[-2000:]
-        res[n] = json.loads(p.stdout.strip().splitlines()[-1])
+    for n, proc in procs.items():
+        stdout, stderr = proc.communicate(timeout=600)
+        assert proc.returncode == 0, stderr[-2000:]
+        res[n] = json.loads(stdout.strip().splitlines()[-1])
     assert res[2]["devices"] == 2 and res[2]["sharded"] == 2
     np.testing.assert_allclose(res[1]["ret"], res[2]["ret"], rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(res[1]["loss"], res[2]["loss"], rtol=1e-4, atol=1e-6)

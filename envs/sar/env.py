@@ -1,6 +1,6 @@
 """Swarm search and rescue (SAR): a JAX-native 2-D abstraction of the paper's multi-UAV task.
 
-Spec: ``/work/shared/SAR_SPEC.md``. Scouts (fast, wide sensor) find hidden victims; rescuers
+The task as a contract: docs/SAR.md, "The task". Scouts (fast, wide sensor) find hidden victims; rescuers
 (slow, short sensor, a winch) rescue detected ones. Agent order: scouts first, then rescuers.
 
 One step, in this order (every number below is a constructor argument):

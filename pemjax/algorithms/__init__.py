@@ -1,6 +1,40 @@
-"""HAPPO / HAA2C (sequential, per-agent parameters) and MAPPO (shared actor), PEM on any of them."""
+"""Algorithm families behind one protocol (``pemjax.algorithms.base``).
+
+``FAMILIES`` maps each family's module (under ``pemjax/algorithms/``) to the algorithm names it
+trains; ``make(cfg, env)`` builds the family of ``cfg.algo``. Family modules are imported only
+when built, so that ``pemjax.config`` can read the names without importing any of them.
+"""
+from __future__ import annotations
+
+import importlib
+from typing import Dict, Tuple
+
 from pemjax.algorithms.actor import ActorUpdate
 from pemjax.algorithms.critic import CriticUpdate
 from pemjax.algorithms.losses import critic_loss, haa2c_actor_objective, happo_actor_objective
 
-__all__ = ["ActorUpdate", "CriticUpdate", "critic_loss", "haa2c_actor_objective", "happo_actor_objective"]
+#: module name -> (class name, algorithm names it trains)
+FAMILIES: Dict[str, Tuple[str, Tuple[str, ...]]] = {
+    "onpolicy": ("OnPolicy", ("happo", "haa2c", "mappo", "pem_happo", "pem_haa2c", "pem_mappo")),
+}
+
+#: every algorithm name, in the order the CLI lists them
+ALGOS: Tuple[str, ...] = tuple(a for _, names in FAMILIES.values() for a in names)
+
+
+def family_of(algo: str) -> str:
+    for module, (_, names) in FAMILIES.items():
+        if algo in names:
+            return module
+    raise KeyError(f"unknown algorithm {algo!r}; valid: {', '.join(ALGOS)}")
+
+
+def make(cfg, env):
+    """The family object (``base.Algorithm``) that trains ``cfg.algo`` on ``env``."""
+    module = family_of(cfg.algo)
+    cls = getattr(importlib.import_module(f"pemjax.algorithms.{module}"), FAMILIES[module][0])
+    return cls(cfg, env)
+
+
+__all__ = ["ALGOS", "FAMILIES", "ActorUpdate", "CriticUpdate", "critic_loss", "family_of",
+           "haa2c_actor_objective", "happo_actor_objective", "make"]

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import optax
 
 from pemjax import pem as P
-from pemjax.algorithms.losses import OBJECTIVES, global_norm
+from pemjax.algorithms.losses import OBJECTIVES
 from pemjax.algorithms.minibatch import shuffled_minibatches
 from pemjax.rollout import ActorSet
 
@@ -83,7 +83,7 @@ class ActorUpdate:
         updates, opt_state = self.tx.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
         metrics = {"actor_objective": l_clip, "entropy": jnp.mean(h), "pem_term": term,
-                   "actor_grad_norm": global_norm(grads), **aux}
+                   "actor_grad_norm": optax.tree_utils.tree_norm(grads), **aux}
         return params, opt_state, pem_state, metrics
 
     def _epochs(self, key, params, opt_state, pem_state, batch: Dict[str, jax.Array], make_objective):

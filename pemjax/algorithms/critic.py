@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import optax
 
 from pemjax import valuenorm as VN
-from pemjax.algorithms.losses import critic_loss, global_norm
+from pemjax.algorithms.losses import critic_loss
 from pemjax.algorithms.minibatch import shuffled_minibatches
 from pemjax.networks import Critic
 
@@ -57,7 +57,7 @@ class CriticUpdate:
                 l, g = jax.value_and_grad(loss)(params)
                 updates, opt_state = self.tx.update(g, opt_state, params)
                 params = optax.apply_updates(params, updates)
-                return (params, opt_state, vnorm), {"critic_loss": l, "critic_grad_norm": global_norm(g)}
+                return (params, opt_state, vnorm), {"critic_loss": l, "critic_grad_norm": optax.tree_utils.tree_norm(g)}
 
             return jax.lax.scan(minibatch, carry, mbs)
 

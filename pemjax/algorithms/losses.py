@@ -18,6 +18,9 @@ def haa2c_actor_objective(logp, old_logp, adv, factor, clip=None):
 
 
 def huber(x, delta):
+    """Huber loss of the error ``x``. Not ``optax.huber_loss``: the same function, but its gradient
+    is computed differently in the linear regime (|x| > delta) and differs in the last bits there,
+    which would change training results."""
     a = jnp.abs(x)
     return jnp.where(a <= delta, 0.5 * x * x, delta * (a - 0.5 * delta))
 
@@ -35,9 +38,3 @@ def critic_loss(values, old_values, targets, *, clip, value_clip=True, use_huber
 
 
 OBJECTIVES = {"happo": happo_actor_objective, "haa2c": haa2c_actor_objective, "mappo": happo_actor_objective}
-
-
-def global_norm(tree):
-    """L2 norm over all leaves (for logging; optax renames its helper between versions)."""
-    import jax
-    return jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree_util.tree_leaves(tree)))

@@ -1,0 +1,121 @@
+"""The on-policy family: HAPPO, HAA2C, MAPPO and their PEM variants, behind the protocol of
+``pemjax.algorithms.base``.
+
+One iteration: rollout (a ``lax.scan`` over time, environments vmapped) -> GAE that bootstraps
+truncated episodes from their final state and stops at terminal ones -> advantages normalised
+once -> actor update (HAPPO/HAA2C: agents one after another in a fresh random order; MAPPO: one
+shared actor, all agents at once; PEM in the loop, ``pemjax.algorithms.actor``) -> critic update
+(``pemjax.algorithms.critic``).
+"""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, Dict
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from pemjax import valuenorm as VN
+from pemjax.algorithms.actor import ActorUpdate
+from pemjax.algorithms.critic import CriticUpdate
+from pemjax.networks import Actor, Critic, Policy
+from pemjax.rollout import ActorSet, episode_stats, gae, rollout
+
+if TYPE_CHECKING:
+    from pemjax.config import Config
+
+
+@flax.struct.dataclass
+class TrainState:
+    actor_params: Any
+    critic_params: Any
+    actor_opt: Any
+    critic_opt: Any
+    pem: Any
+    vnorm: VN.ValueNormState
+    env_state: Any
+    obs: jax.Array
+    key: jax.Array
+    iteration: jax.Array
+
+
+def optimizer(cfg: "Config", lr: float) -> optax.GradientTransformation:
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr, eps=cfg.adam_eps))
+
+
+class OnPolicy:
+    """Static pieces of an on-policy run (networks, optimisers, update rules), built once."""
+
+    #: losses, entropy, PEM term and gradient norms: finite in every healthy iteration
+    guarded = ("actor_objective", "critic_loss", "entropy", "pem_term", "actor_grad_norm", "critic_grad_norm")
+
+    def __init__(self, cfg: "Config", env):
+        self.cfg, self.env = cfg, env
+        policy = Policy(Actor(action_dim=env.action_dim, continuous=env.continuous, hidden=tuple(cfg.hidden),
+                              activation=cfg.activation, layer_norm=cfg.layer_norm, std_x_coef=cfg.std_x_coef,
+                              std_y_coef=cfg.std_y_coef), continuous=env.continuous)
+        self.actors = ActorSet(policy=policy, num_agents=env.num_agents, shared=not cfg.sequential,
+                               obs_mask=env.obs_mask, action_mask=env.action_mask)
+        self.critic = Critic(hidden=tuple(cfg.hidden), activation=cfg.activation, layer_norm=cfg.layer_norm)
+        self.actor_tx = optimizer(cfg, cfg.actor_lr)
+        self.critic_tx = optimizer(cfg, cfg.critic_lr)
+        self.actor_update = ActorUpdate.from_config(cfg, self.actors, self.actor_tx)
+        self.critic_update = CriticUpdate.from_config(cfg, self.critic, self.critic_tx)
+        self.steps_per_iteration = cfg.batch_size
+
+    def init(self, key) -> TrainState:
+        cfg, env = self.cfg, self.env
+        k_actor, k_critic, k_env, key = jax.random.split(key, 4)
+        actor_params = self.actors.init(k_actor)
+        critic_params = self.critic.init(k_critic, jnp.zeros((env.global_state_dim,)))
+        if self.actors.shared:
+            actor_opt = self.actor_tx.init(actor_params)
+        else:
+            actor_opt = jax.vmap(self.actor_tx.init)(actor_params)
+        obs, env_state = jax.vmap(env.reset)(jax.random.split(k_env, cfg.num_envs))
+        return TrainState(actor_params=actor_params, critic_params=critic_params, actor_opt=actor_opt,
+                          critic_opt=self.critic_tx.init(critic_params), pem=self.actor_update.init_pem(actor_params),
+                          vnorm=VN.valuenorm_init(), env_state=env_state, obs=obs, key=key,
+                          iteration=jnp.zeros((), jnp.int32))
+
+    def iteration(self, ts: TrainState):
+        cfg, env = self.cfg, self.env
+        key, k_roll, k_actor, k_critic = jax.random.split(ts.key, 4)
+        env_state, obs, traj = rollout(env, self.actors, self.critic, ts.actor_params, ts.critic_params,
+                                       ts.env_state, ts.obs, k_roll, cfg.rollout_len, cfg.reward_reduce)
+        t_len, n_env = traj.reward.shape
+        values = VN.denormalize(ts.vnorm, traj.value, cfg.value_norm)
+        next_values = VN.denormalize(ts.vnorm, self.critic.apply(ts.critic_params, traj.final_global_state),
+                                     cfg.value_norm)
+        adv, returns = gae(values, traj.reward, next_values, traj.terminated.astype(jnp.float32),
+                           traj.truncated, cfg.gamma, cfg.gae_lambda)
+
+        flat = lambda x: x.reshape((t_len * n_env,) + x.shape[2:])
+        adv_f = flat(adv)
+        adv_n = (adv_f - jnp.mean(adv_f)) / (jnp.std(adv_f) + 1e-5)   # once per iteration
+        update = self.actor_update.sequential if cfg.sequential else self.actor_update.simultaneous
+        actor_params, actor_opt, pem_state, a_met = update(
+            k_actor, ts.actor_params, ts.actor_opt, ts.pem, flat(traj.obs), flat(traj.action),
+            flat(traj.log_prob), adv_n)
+        critic_params, critic_opt, vnorm, c_met = self.critic_update(
+            k_critic, ts.critic_params, ts.critic_opt, ts.vnorm, flat(traj.global_state), flat(traj.value),
+            flat(returns))
+
+        ts = TrainState(actor_params=actor_params, critic_params=critic_params, actor_opt=actor_opt,
+                        critic_opt=critic_opt, pem=pem_state, vnorm=vnorm, env_state=env_state, obs=obs, key=key,
+                        iteration=ts.iteration + 1)
+        metrics = {**episode_stats(traj), **a_met, **c_met, "advantage_std": jnp.std(adv_f),
+                   "value_mean": jnp.mean(values)}
+        return ts, metrics
+
+    def policy(self, params, obs, avail=None):
+        """Gaussian mean / argmax over each agent's valid actions."""
+        del avail  # no registered env has per-step action masks yet; the static masks apply
+        return self.actors.act(None, params, obs, deterministic=True)[0]
+
+    def policy_params(self, ts: TrainState):
+        return ts.actor_params
+
+    def export(self, ts: TrainState) -> Dict[str, Any]:
+        return {"actor": ts.actor_params, "critic": ts.critic_params, "value_norm": ts.vnorm}
