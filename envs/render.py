@@ -167,11 +167,15 @@ def render_episode(env: MultiAgentEnv, states_or_rollout: Any, path: Union[str, 
     base = _unwrap(env)
     states = [_base_state(env, s) for s in _as_state_list(env, states_or_rollout)]
     frames = _render_frames(base, states, draw, size_px, title)
+    from pemjax.atomic import atomic_write  # the project's one atomic writer (same distribution)
+
     path.parent.mkdir(parents=True, exist_ok=True)
     if suffix == ".gif":
-        iio.imwrite(path, np.stack(frames), extension=".gif", duration=int(1000 / fps), loop=0)
+        data = iio.imwrite("<bytes>", np.stack(frames), extension=".gif", duration=int(1000 / fps), loop=0)
     else:
-        iio.imwrite(path, frames[0] if len(frames) == 1 else filmstrip(frames, max_png_frames), extension=".png")
+        data = iio.imwrite("<bytes>", frames[0] if len(frames) == 1 else filmstrip(frames, max_png_frames),
+                           extension=".png")
+    atomic_write(path, data)
     return path
 
 
