@@ -16,7 +16,7 @@ SEEDS ?= 4
 STEPS ?=
 TRAIN_ARGS ?=
 
-.PHONY: setup setup-brax test test-slow train resume bench-env bench-mamujoco bench-train render clean help
+.PHONY: setup setup-brax setup-pz122 test test-slow train resume bench-env bench-mamujoco bench-train render clean help
 
 help:
 	@echo "make train ENV=spread [ALGO=pem_happo SEEDS=4 STEPS=2000000]   train (creates .venv)"
@@ -41,10 +41,21 @@ setup: $(STAMP)
 
 setup-brax: $(BRAX_STAMP)
 
-test: $(STAMP)
+# PettingZoo 1.22.3 (the MPE "v2" the paper ran: simple_spread_v2 / simple_reference_v2) for the v2
+# parity test, in its own venv: it needs gymnasium 0.28 and numpy < 2. If it cannot be built, the
+# parity test is skipped and says why (the marker file is then not written, so the next run retries).
+PZ122 := .venv-pz122
+$(PZ122)/.installed:
+	@test -x $(PZ122)/bin/python || $(PYTHON) -m venv $(PZ122)
+	@$(PZ122)/bin/pip install -q "pettingzoo==1.22.3" "gymnasium==0.28.1" pygame "numpy<2" && touch $@ \
+		|| echo "PettingZoo 1.22.3 could not be installed into $(PZ122); the MPE v2 parity test will be skipped"
+
+setup-pz122: $(PZ122)/.installed
+
+test: $(STAMP) $(PZ122)/.installed
 	$(PY) -m pytest
 
-test-slow: $(STAMP)
+test-slow: $(STAMP) $(PZ122)/.installed
 	$(PY) -m pytest -m slow -o addopts='-q'
 
 train: $(STAMP) $(NEEDS_BRAX)
@@ -74,4 +85,4 @@ bench-train: $(STAMP) $(PEERS)/.installed
 	$(PEER_ENV) $(PY) benchmarks/bench_train.py $(BENCH_ARGS)
 
 clean:
-	rm -rf $(VENV) $(PEERS) build *.egg-info
+	rm -rf $(VENV) $(PEERS) $(PZ122) build *.egg-info

@@ -26,6 +26,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from envs.core import MultiAgentEnv  # noqa: E402
+from envs.mpe.core import force_to_continuous  # noqa: E402
 
 AGENT_COLOR = (0.35, 0.35, 0.85)  # mpe2 simple_spread agents
 LANDMARK_COLOR = (0.25, 0.25, 0.25)  # mpe2 simple_spread landmarks
@@ -239,10 +240,8 @@ def spread_greedy_policy(env: MultiAgentEnv, gain: float = 1.5, damping: float =
         goal = jax.vmap(assign)(rel_l, rel_a)
         to_goal = jnp.take_along_axis(rel_l, goal[:, None, None], axis=1)[:, 0]
         force = gain * to_goal - damping * vel
-        if env.continuous:
-            fx, fy = force[:, 0], force[:, 1]
-            a = jnp.stack([jnp.zeros_like(fx), -fx, fx, -fy, fy], axis=1)
-            return jnp.clip(a, 0.0, 1.0)
+        if env.continuous:   # the action that pushes along `force` (its signs depend on the version)
+            return force_to_continuous(force, getattr(env, "version", "v3"))
         # discrete: [no_op, left, right, down, up]; idle when nearly there
         axis_x = jnp.abs(force[:, 0]) >= jnp.abs(force[:, 1])
         move = jnp.where(axis_x, jnp.where(force[:, 0] < 0, 1, 2), jnp.where(force[:, 1] < 0, 3, 4))

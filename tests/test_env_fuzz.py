@@ -49,7 +49,8 @@ B = 8  # parallel environments per rollout
 # variants whose rollout compiles and runs in a few seconds (about 4 s for MPE, 9 s for SAR, CPU
 # time); the rest run under `make test-slow`: sar_swarm-disc (sar_discrete's code at swarm size)
 # and any env not listed, e.g. the brax MA-MuJoCo tasks (minutes of compile each)
-FAST = {"spread-cont", "spread-disc", "reference-cont", "reference-disc", "sar", "sar_discrete", "sar_swarm-cont"}
+FAST = {"spread-cont", "spread-disc", "reference-cont", "reference-disc", "sar", "sar_discrete", "sar_swarm-cont",
+        "spread-cont-v2", "reference-disc-v2"}
 # hypothesis examples per env (each runs two rollouts), sized for a few seconds after the compile
 EXAMPLES = {"sar_swarm": 3}
 DEFAULT_EXAMPLES, SLOW_EXAMPLES = 10, 3
@@ -77,10 +78,13 @@ def _variants():
                 reason=f"{name}: optional dependency not installed ({e})")))
             continue
         flavours = (True, False) if "continuous" in kwargs else (None,)
-        for c in flavours:
-            tag = name if c is None else f"{name}-{'cont' if c else 'disc'}"
-            marks = () if tag in FAST else (pytest.mark.slow,)
-            params.append(pytest.param((name, c), id=tag, marks=marks))
+        versions = (None, "v2") if "version" in kwargs else (None,)   # MPE: the default v3, and v2
+        for version in versions:
+            for c in flavours:
+                tag = name if c is None else f"{name}-{'cont' if c else 'disc'}"
+                tag += f"-{version}" if version else ""
+                marks = () if tag in FAST else (pytest.mark.slow,)
+                params.append(pytest.param((name, c, version), id=tag, marks=marks))
     return params
 
 
@@ -92,8 +96,10 @@ class Case(NamedTuple):
 
 
 @functools.lru_cache(maxsize=None)
-def _case(name: str, continuous: Optional[bool]) -> Case:
+def _case(name: str, continuous: Optional[bool], version: Optional[str] = None) -> Case:
     kwargs = {} if continuous is None else {"continuous": continuous}
+    if version is not None:
+        kwargs["version"] = version
     fast = name in {tag.split("-")[0] for tag in FAST}
     if not fast and "max_steps" in valid_kwargs(name):
         kwargs["max_steps"] = SLOW_MAX_STEPS

@@ -1,12 +1,15 @@
-"""Particle physics shared by the MPE tasks, reproducing ``mpe2._mpe_utils.core.World.step``.
+"""Particle physics shared by the MPE tasks, reproducing ``mpe2._mpe_utils.core.World.step``
+(the "v3" tasks) and PettingZoo 1.22's ``World.step`` (the "v2" tasks the paper ran).
 
 Entities are ordered agents first, then landmarks (mpe2's ``world.entities``). One physics step:
 
 1. force on each movable agent = its action force ``u`` (no motor noise in these tasks);
 2. plus soft contact forces between every pair of colliding entities;
-3. integrate (this order matters, it is mpe2's): ``pos += vel * dt`` with the *old* velocity,
-   then ``vel *= 1 - damping``, then ``vel += force / mass * dt``, then clamp the speed to
-   ``max_speed`` when one is set.
+3. integrate. The two versions differ here, and only here:
+   - v3 (mpe2): ``pos += vel * dt`` with the *old* velocity, then ``vel *= 1 - damping``, then
+     ``vel += force / mass * dt``, then clamp the speed to ``max_speed`` when one is set;
+   - v2 (PettingZoo <= 1.22, semi-implicit Euler): ``vel *= 1 - damping``, ``vel += force / mass
+     * dt``, clamp, then ``pos += vel * dt`` with the *new* velocity.
 
 Everything is vectorised over entity pairs (no Python loop over entities). Computations run in the
 dtype of the state (float32 normally; float64 states, under ``jax.enable_x64``, exist only to prove
@@ -44,20 +47,36 @@ class WorldSpec:
     max_speed: Optional[float] = None
     #: mpe2's ``initial_mass`` (1.0 for every entity of these tasks)
     mass: float = 1.0
+    #: v2 (PettingZoo 1.22) integration: move with the updated velocity (see the module docstring)
+    velocity_first: bool = False
 
     @property
     def num_entities(self) -> int:
         return self.num_agents + self.num_landmarks
 
 
-def movement_continuous(a: jax.Array, sensitivity: float, dtype) -> jax.Array:
+def movement_continuous(a: jax.Array, sensitivity: float, dtype, version: str = "v3") -> jax.Array:
     """``[N, 5]`` Box(0,1) movement actions -> ``[N, 2]`` forces of ``dtype``.
 
-    mpe2 reads ``[no_op, left, right, down, up]``: ``u_x = a[2] - a[1]``, ``u_y = a[4] - a[3]``
-    (component 0 is ignored), then scales by the sensitivity. It subtracts in the action's own
-    dtype before promoting; so do we, which keeps float64 runs bit-comparable."""
-    u = jnp.stack([a[:, 2] - a[:, 1], a[:, 4] - a[:, 3]], axis=-1)
+    mpe2 (v3) reads ``[no_op, left, right, down, up]``: ``u_x = a[2] - a[1]``, ``u_y = a[4] - a[3]``
+    (component 0 is ignored), then scales by the sensitivity. PettingZoo 1.22 (v2) kept the
+    original MPE's opposite signs, ``u_x = a[1] - a[2]``, ``u_y = a[3] - a[4]``: "left" pushes
+    right. Both subtract in the action's own dtype before promoting; so do we, which keeps
+    float64 runs bit-comparable."""
+    if version == "v2":
+        u = jnp.stack([a[:, 1] - a[:, 2], a[:, 3] - a[:, 4]], axis=-1)
+    else:
+        u = jnp.stack([a[:, 2] - a[:, 1], a[:, 4] - a[:, 3]], axis=-1)
     return u.astype(dtype) * sensitivity
+
+
+def force_to_continuous(force: jax.Array, version: str = "v3") -> jax.Array:
+    """The inverse of ``movement_continuous`` for scripted policies: ``[N, 2]`` desired forces
+    (in units of the sensitivity) -> ``[N, 5]`` Box(0,1) actions, clipped."""
+    fx, fy = force[:, 0], force[:, 1]
+    if version == "v2":
+        fx, fy = -fx, -fy
+    return jnp.clip(jnp.stack([jnp.zeros_like(fx), -fx, fx, -fy, fy], axis=1), 0.0, 1.0)
 
 
 def movement_discrete(m: jax.Array, sensitivity: float, dtype) -> jax.Array:
@@ -95,14 +114,15 @@ def contact_forces(spec: WorldSpec, p_pos: jax.Array) -> jax.Array:
 
 def integrate(spec: WorldSpec, p_pos: jax.Array, p_vel: jax.Array,
               force: jax.Array) -> Tuple[jax.Array, jax.Array]:
-    """One Euler step in mpe2's order; non-movable entities are left untouched."""
+    """One Euler step in the version's order; non-movable entities are left untouched."""
     movable = jnp.asarray(np.asarray(spec.movable))[:, None]
-    new_pos = p_pos + p_vel * spec.dt
     new_vel = p_vel * (1.0 - spec.damping) + (force / spec.mass) * spec.dt
     if spec.max_speed is not None:
         speed = jnp.sqrt(jnp.sum(jnp.square(new_vel), axis=-1, keepdims=True))
         scale = jnp.where(speed > spec.max_speed, spec.max_speed / jnp.maximum(speed, 1e-30), 1.0)
         new_vel = new_vel * scale
+    # v3 moves with the velocity the step started with, v2 with the one it ends with
+    new_pos = p_pos + (new_vel if spec.velocity_first else p_vel) * spec.dt
     return jnp.where(movable, new_pos, p_pos), jnp.where(movable, new_vel, p_vel)
 
 
@@ -114,8 +134,19 @@ def physics_step(spec: WorldSpec, p_pos: jax.Array, p_vel: jax.Array,
     return integrate(spec, p_pos, p_vel, force)
 
 
+VERSIONS = ("v2", "v3")
+
+
+def check_version(task: str, version: str) -> str:
+    if version not in VERSIONS:
+        raise ValueError(f"{task}: version must be 'v2' (PettingZoo 1.22, what the paper ran) or 'v3' (mpe2, "
+                         f"the default); got {version!r}")
+    return version
+
+
 def reset_positions(key: jax.Array, spec: WorldSpec) -> Tuple[jax.Array, jax.Array]:
-    """mpe2 draws every agent and landmark position uniformly in [-1, 1)^2, velocities zero."""
+    """mpe2 (and PettingZoo 1.22) draw every agent and landmark position uniformly in [-1, 1)^2,
+    velocities zero."""
     p_pos = jax.random.uniform(key, (spec.num_entities, 2), jnp.float32, -1.0, 1.0)
     return p_pos, jnp.zeros_like(p_pos)
 

@@ -1,4 +1,8 @@
-"""``simple_reference_v3`` in JAX, step-for-step equal to mpe2's.
+"""``simple_reference_v3`` (mpe2, ``version="v3"``, the default) or PettingZoo 1.22's
+``simple_reference_v2`` (``version="v2"``, what HARL and the paper ran) in JAX, each step-for-step
+equal to its original. v2 differs from v3 only in its integration order (``envs.mpe.core``) and
+in the signs of its continuous movement actions (``u = 5 * (a[1] - a[2], a[3] - a[4])``); its
+agents do not collide, so spread's v2 self-collision does not arise here.
 
 Two agents (non-colliding, speaking) and three fixed landmarks coloured red, green, blue. Agent
 i privately knows ``goal[i]``: the landmark its *partner* must reach (mpe2's ``goal_b``; its
@@ -54,17 +58,19 @@ class ReferenceState:
 
 
 class SimpleReference(MultiAgentEnv):
-    """mpe2 ``simple_reference_v3``.
+    """mpe2 ``simple_reference_v3`` (or PettingZoo 1.22's ``simple_reference_v2``).
 
     ``step`` validates actions with ``check_actions``: wrong shape/dtype raise at trace time;
     continuous NaN/inf entries become 0 and everything is clipped to [0, 1] (mpe2 clips too);
     discrete indices are clipped to 0..49 (mpe2 asserts instead)."""
 
-    def __init__(self, continuous: bool = True, local_ratio: float = 0.5, max_steps: int = 25):
+    def __init__(self, continuous: bool = True, local_ratio: float = 0.5, max_steps: int = 25,
+                 version: str = "v3"):
         if not 0.0 <= float(local_ratio) <= 1.0:
             raise ValueError(f"reference: local_ratio must lie in [0, 1]; got {local_ratio!r}")
         if not isinstance(max_steps, int) or max_steps < 1:
             raise ValueError(f"reference: max_steps must be a positive int; got {max_steps!r}")
+        self.version = core.check_version("reference", version)
         self.name = "reference"
         self.num_agents = NUM_AGENTS
         self.num_landmarks = NUM_LANDMARKS
@@ -79,6 +85,7 @@ class SimpleReference(MultiAgentEnv):
         self.spec = core.WorldSpec(
             num_agents=NUM_AGENTS, num_landmarks=NUM_LANDMARKS, size=(ENTITY_SIZE,) * e,
             collide=(False,) * e, movable=(True,) * NUM_AGENTS + (False,) * NUM_LANDMARKS,
+            velocity_first=self.version == "v2",
         )
         # with two agents the partner of i is 1 - i
         self._partner = core.others_index(NUM_AGENTS)[:, 0]
@@ -96,7 +103,7 @@ class SimpleReference(MultiAgentEnv):
         actions = self.check_actions(actions)
         dtype, sens = state.p_pos.dtype, self.spec.sensitivity
         if self.continuous:
-            u = core.movement_continuous(actions[:, :5], sens, dtype)
+            u = core.movement_continuous(actions[:, :5], sens, dtype, self.version)
             c = actions[:, 5:].astype(dtype)
         else:
             u = core.movement_discrete(actions % 5, sens, dtype)

@@ -1,11 +1,19 @@
-"""``simple_spread_v3`` (cooperative navigation) in JAX, step-for-step equal to mpe2's.
+"""Cooperative navigation in JAX: mpe2's ``simple_spread_v3`` (``version="v3"``, the default) or
+PettingZoo 1.22's ``simple_spread_v2`` (``version="v2"``, what HARL and the paper ran), each
+step-for-step equal to its original.
 
 N agents (radius 0.15, colliding, silent) and N landmarks (non-colliding, fixed). Reward of agent
 i after each step::
 
     global = -sum_landmarks min_agents |p_agent - p_landmark|
-    local_i = -#{j != i : |p_i - p_j| < 0.3}
+    local_i = -#{j != i : |p_i - p_j| < 0.3}        (v2: j = i counts too, see below)
     r_i = (1 - local_ratio) * global + local_ratio * local_i
+
+v2 differs from v3 in three places, and nowhere else: (1) its collision count loops over all
+agents *including i itself*, which is always within 0.3 of itself, so every agent pays one
+collision every step (-local_ratio per agent per step: -37.5 team return over a 25-step episode of
+3 agents); (2) it integrates velocity first and moves with the new one (``envs.mpe.core``);
+(3) its continuous actions push the other way (``u = 5 * (a[1] - a[2], a[3] - a[4])``).
 
 Observation of agent i (size 4 + 2N + 4(N-1), 18 for N=3)::
 
@@ -13,8 +21,8 @@ Observation of agent i (size 4 + 2N + 4(N-1), 18 for N=3)::
 
 where ``c_k`` is the (always zero, agents are silent) 2-dim communication state mpe2 still
 includes. Actions: Discrete(5) ``[no_op, left, right, down, up]`` or Box(0,1)^5 read as
-``u = 5 * (a[2] - a[1], a[4] - a[3])``. Episodes last exactly ``max_steps`` steps and end
-truncated, never terminated.
+``u = 5 * (a[2] - a[1], a[4] - a[3])`` (v2: the opposite signs). Episodes last exactly
+``max_steps`` steps and end truncated, never terminated (both versions).
 """
 from __future__ import annotations
 
@@ -45,20 +53,22 @@ class SpreadState:
 
 
 class SimpleSpread(MultiAgentEnv):
-    """mpe2 ``simple_spread_v3`` with ``N = num_agents`` agents and landmarks.
+    """mpe2 ``simple_spread_v3`` (or PettingZoo 1.22's ``simple_spread_v2`` with
+    ``version="v2"``) with ``N = num_agents`` agents and landmarks.
 
     ``step`` validates actions with ``check_actions``: wrong shape/dtype raise at trace time;
     continuous NaN/inf entries become 0 and everything is clipped to [0, 1] (mpe2 clips too);
     discrete indices are clipped to 0..4 (mpe2 asserts instead)."""
 
     def __init__(self, num_agents: int = 3, continuous: bool = True, local_ratio: float = 0.5,
-                 max_steps: int = 25):
+                 max_steps: int = 25, version: str = "v3"):
         if not isinstance(num_agents, int) or num_agents < 2:
             raise ValueError(f"spread: num_agents must be an int >= 2; got {num_agents!r}")
         if not 0.0 <= float(local_ratio) <= 1.0:
             raise ValueError(f"spread: local_ratio must lie in [0, 1]; got {local_ratio!r}")
         if not isinstance(max_steps, int) or max_steps < 1:
             raise ValueError(f"spread: max_steps must be a positive int; got {max_steps!r}")
+        self.version = core.check_version("spread", version)
         n = num_agents
         self.name = "spread"
         self.num_agents = n
@@ -75,6 +85,7 @@ class SimpleSpread(MultiAgentEnv):
             size=(AGENT_SIZE,) * n + (LANDMARK_SIZE,) * n,
             collide=(True,) * n + (False,) * n,
             movable=(True,) * n + (False,) * n,
+            velocity_first=self.version == "v2",
         )
         self._others = core.others_index(n)
 
@@ -89,7 +100,7 @@ class SimpleSpread(MultiAgentEnv):
         actions = self.check_actions(actions)
         dtype, sens = state.p_pos.dtype, self.spec.sensitivity
         if self.continuous:
-            u = core.movement_continuous(actions, sens, dtype)
+            u = core.movement_continuous(actions, sens, dtype, self.version)
         else:
             u = core.movement_discrete(actions, sens, dtype)
         p_pos, p_vel = core.physics_step(self.spec, state.p_pos, state.p_vel, u)
@@ -105,7 +116,9 @@ class SimpleSpread(MultiAgentEnv):
         agents, landmarks = state.p_pos[:n], state.p_pos[n:]
         global_r = -jnp.sum(jnp.min(core.pairwise_dist(agents, landmarks), axis=0))
         d = core.pairwise_dist(agents, agents)
-        hit = (d < 2 * AGENT_SIZE) & ~jnp.eye(n, dtype=bool)
+        hit = d < 2 * AGENT_SIZE
+        if self.version == "v3":   # v2 counts each agent's collision with itself (d_ii = 0)
+            hit = hit & ~jnp.eye(n, dtype=bool)
         local_r = -jnp.sum(hit, axis=1).astype(d.dtype)
         lr = self.local_ratio
         return global_r * (1.0 - lr) + local_r * lr
