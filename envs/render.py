@@ -26,7 +26,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from envs.core import MultiAgentEnv  # noqa: E402
-from envs.mpe.core import force_to_continuous  # noqa: E402
+from envs.mpe.scripted import spread_greedy_policy  # noqa: E402,F401 (re-exported)
 
 AGENT_COLOR = (0.35, 0.35, 0.85)  # mpe2 simple_spread agents
 LANDMARK_COLOR = (0.25, 0.25, 0.25)  # mpe2 simple_spread landmarks
@@ -211,43 +211,6 @@ def rollout_states(env: MultiAgentEnv, key: jax.Array, policy: Optional[Policy] 
     ends = np.flatnonzero(done)
     length = (ends[0] + 1 if ends.size else steps) + 1  # + the reset state
     return jax.tree.map(lambda x: x[:length], states)
-
-
-# ---- a scripted MPE policy for pictures -------------------------------------------------------------
-def spread_greedy_policy(env: MultiAgentEnv, gain: float = 1.5, damping: float = 0.6) -> Policy:
-    """simple_spread: every agent solves the same greedy agent-landmark assignment from its own
-    observation (so all agents agree without talking) and steers to its landmark with a PD law.
-    Relies on spread's observation layout ``[vel, pos, landmarks - pos, others - pos, comm]``."""
-    n = env.num_agents
-
-    def assign(rel_landmarks: jax.Array, rel_agents: jax.Array) -> jax.Array:
-        # rel_*: positions relative to the observing agent; row 0 of rel_agents is that agent
-        d = jnp.linalg.norm(rel_agents[:, None, :] - rel_landmarks[None, :, :], axis=-1)  # [agent, landmark]
-        target = jnp.zeros((n,), jnp.int32)
-        for _ in range(n):  # n is static: n rounds of "closest free pair wins"
-            flat = jnp.argmin(d)
-            i, j = flat // n, flat % n
-            target = target.at[i].set(j)
-            d = d.at[i, :].set(jnp.inf).at[:, j].set(jnp.inf)
-        return target[0]
-
-    def policy(key: jax.Array, obs: jax.Array) -> jax.Array:
-        del key
-        vel = obs[:, 0:2]
-        rel_l = obs[:, 4:4 + 2 * n].reshape(n, n, 2)
-        rel_o = obs[:, 4 + 2 * n:4 + 2 * n + 2 * (n - 1)].reshape(n, n - 1, 2)
-        rel_a = jnp.concatenate([jnp.zeros((n, 1, 2)), rel_o], axis=1)
-        goal = jax.vmap(assign)(rel_l, rel_a)
-        to_goal = jnp.take_along_axis(rel_l, goal[:, None, None], axis=1)[:, 0]
-        force = gain * to_goal - damping * vel
-        if env.continuous:   # the action that pushes along `force` (its signs depend on the version)
-            return force_to_continuous(force, getattr(env, "version", "v3"))
-        # discrete: [no_op, left, right, down, up]; idle when nearly there
-        axis_x = jnp.abs(force[:, 0]) >= jnp.abs(force[:, 1])
-        move = jnp.where(axis_x, jnp.where(force[:, 0] < 0, 1, 2), jnp.where(force[:, 1] < 0, 3, 4))
-        return jnp.where(jnp.linalg.norm(force, axis=1) < 0.05, 0, move).astype(jnp.int32)
-
-    return policy
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:

@@ -32,6 +32,8 @@ def _load(rel: str):
     ("experiments/learning_check.py", ["--steps", "0"], ">= 1"),
     ("experiments/learning_check.py", ["--steps", "lots"], "not a number"),
     ("experiments/learning_check.py", ["--seeds", "0"], "positive"),
+    ("experiments/learning_check.py", ["--mpe-version", "v4"], "invalid choice"),
+    ("experiments/learning_check.py", ["--mpe-version", "v2", "--algos", "happo,pem_mappo"], "no Table 1 figure"),
     ("experiments/mamujoco_study.py", ["--envs", "ant_4x2,spread"], "unknown 'spread'"),
     ("experiments/mamujoco_study.py", ["--algos", "happo,sac"], "unknown 'sac'"),
     ("experiments/mamujoco_study.py", ["--steps", "lots"], "not a number"),
@@ -110,8 +112,8 @@ def test_learning_check_tiny_run(tmp_path, monkeypatch, capsys):
     lc = _load("experiments/learning_check.py")
     real = lc.config_for
 
-    def tiny(env, algo, steps, seeds):  # a minuscule network/batch, the script's logic unchanged
-        cfg = real(env, algo, steps, seeds)
+    def tiny(env, algo, steps, seeds, version="v3"):  # a minuscule network/batch, the script's logic unchanged
+        cfg = real(env, algo, steps, seeds, version)
         return dataclasses.replace(cfg, num_envs=2, rollout_len=8, hidden=(8,), eval_episodes=2, eval_every=1)
 
     monkeypatch.setattr(lc, "config_for", tiny)
@@ -127,6 +129,29 @@ def test_learning_check_tiny_run(tmp_path, monkeypatch, capsys):
     assert row["met"] == (row["final_mean"] >= -65.0)
     assert (tmp_path / "res" / "learning_check.png").stat().st_size > 0
     assert Path(row["run_dir"]).is_dir() and (Path(row["run_dir"]) / "summary.json").exists()
+
+
+def test_learning_check_on_v2_trains_v2_against_the_papers_figures():
+    lc = _load("experiments/learning_check.py")
+    a = lc.parse_args(["--mpe-version", "v2", "--steps", "32", "--seeds", "2", "--algos", "happo,pem_happo"])
+    assert {cfg.env_kwargs["version"] for cfg in a.configs.values()} == {"v2"}
+    assert lc.target_for("spread", "pem_happo", "v2") == -59.78 and lc.target_for("reference", "happo", "v2") == -9.37
+    assert lc.target_for("spread", "pem_happo", "v3") == -65.0
+    assert {cfg.env_kwargs["version"] for cfg in lc.parse_args(["--steps", "32"]).configs.values()} == {"v3"}
+
+
+def test_mpe_baselines_table_and_bad_input(tmp_path, capsys):
+    from envs.mpe.baselines import main
+    out = tmp_path / "b.json"
+    assert main(["--envs", "spread", "--versions", "v2", "--episodes", "3", "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["policy"], r["version"]) for r in rows] == [("random", "v2"), ("scripted", "v2")]
+    assert "| spread | v2 | continuous | scripted |" in capsys.readouterr().out
+    for argv, needle in ((["--versions", "v4"], "unknown 'v4'"), (["--episodes", "1"], ">= 2")):
+        with pytest.raises(SystemExit):
+            main(argv)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("mpe baselines: error:") and needle in err[0], err
 
 
 @pytest.mark.slow

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 import envs
-from envs.render import render_episode, rollout_states, spread_greedy_policy
+from envs.mpe.scripted import spread_greedy_policy
+from envs.render import render_episode, rollout_states
 from envs.wrappers import wrap_for_training
 from test_wrappers import ToyEnv
 
