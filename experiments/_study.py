@@ -11,6 +11,7 @@ imports jax or pemjax at module level. Argument errors use ``pemjax.cliutil`` (`
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import time
 from pathlib import Path
@@ -53,12 +54,13 @@ def check_seeds(seeds: int, fail: Callable[[str], None]) -> None:
 
 
 def add_common_arguments(p: argparse.ArgumentParser, name: str, default_steps: str, envs, default_envs,
-                         default_algos) -> None:
+                         default_algos, default_seeds: int = 4) -> None:
     """The flags every study has: --steps --seeds --envs --algos --out --runs --no-progress."""
     from pemjax.config import ALGOS
 
     p.add_argument("--steps", default=default_steps, help=f"environment steps per seed (default {default_steps})")
-    p.add_argument("--seeds", type=int, default=4, help="seeds per (env, algo), trained at once (default 4)")
+    p.add_argument("--seeds", type=int, default=default_seeds,
+                   help=f"seeds per (env, algo), trained at once (default {default_seeds})")
     p.add_argument("--envs", default=",".join(default_envs), help="comma-separated, from: " + ", ".join(envs))
     p.add_argument("--algos", default=",".join(default_algos), help="comma-separated, from: " + ", ".join(ALGOS))
     p.add_argument("--out", default=str(ROOT / "experiments" / "results"),
@@ -139,3 +141,21 @@ def plot_panels(rows, curve_key: str, decorate: Callable[[Any, str], None], path
         decorate(ax, env)
     fig.tight_layout()
     save_figure(fig, path)
+
+
+def previous_rows(path: Path, a: argparse.Namespace, fail: Callable[[str], None],
+                  keys: tuple = ("steps", "seeds")) -> list:
+    """``--resume``: the rows of an earlier (possibly cut-short) study in ``path``, which must have
+    been made with the same ``keys`` of the arguments (its JSON's ``args``); [] when there is none."""
+    if not path.exists():
+        return []
+    try:
+        old = json.loads(path.read_text())
+        old_args, rows = old["args"], list(old["runs"])
+    except (ValueError, KeyError, TypeError) as e:
+        fail(f"--resume: {path} is not a study result ({e}); move it away or drop --resume")
+    if any(old_args.get(k) != getattr(a, k) for k in keys):
+        made = " ".join(f"--{k.replace('_', '-')} {old_args.get(k)}" for k in keys)
+        fail(f"--resume: {path} was made with {made}, not {' / '.join(str(getattr(a, k)) for k in keys)}; "
+             f"give those or drop --resume")
+    return rows

@@ -30,7 +30,6 @@ the updates cost about as much as the physics. docs/MAMUJOCO.md has the measured
 from __future__ import annotations
 
 import importlib.util
-import json
 import os
 import platform
 import sys
@@ -116,26 +115,11 @@ def result_json(a, rows, complete: bool) -> Dict[str, Any]:
             "runs": rows}
 
 
-def previous_rows(path: Path, a) -> list:
-    """Rows of an earlier (possibly cut-short) study in ``path`` with the same budget and seeds."""
-    if not path.exists():
-        return []
-    try:
-        old = json.loads(path.read_text())
-        old_args, rows = old["args"], list(old["runs"])
-    except (ValueError, KeyError, TypeError) as e:
-        fail(f"--resume: {path} is not a study result ({e}); move it away or drop --resume")
-    if (old_args.get("steps"), old_args.get("seeds")) != (a.steps, a.seeds):
-        fail(f"--resume: {path} was made with --steps {old_args.get('steps')} --seeds {old_args.get('seeds')}, "
-             f"not {a.steps} / {a.seeds}; give those or drop --resume")
-    return rows
-
-
 def main(argv=None) -> int:
     a = parse_args(argv)
     out_dir, runs_root = Path(a.out), Path(a.runs)
     json_path, png_path = out_dir / "mamujoco_study.json", out_dir / "mamujoco_study.png"
-    rows = previous_rows(json_path, a) if a.resume else []
+    rows = _study.previous_rows(json_path, a, fail) if a.resume else []
     done = {(r["env"], r["algo"]) for r in rows}
     for (env, algo), cfg in a.configs.items():
         if (env, algo) in done:

@@ -44,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override any config key, e.g. --set pem.beta=0.5 --set hidden=64,64 "
                         "--set env_kwargs.num_agents=4 (repeatable)")
+    t.add_argument("--sweep", dest="sweeps", action="append", default=[], metavar="KEY=V1,V2,...",
+                   help="train every value of a float hyperparameter (pem.beta, entropy_coef, actor_lr, ...; "
+                        "repeatable: the grid is the product) x every seed in one compiled call")
     t.add_argument("--out", default="runs", help="root directory of run outputs (default runs/)")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.add_argument("--no-plot", action="store_true", help="skip curve.png")
@@ -100,6 +103,12 @@ def _overrides(args) -> dict:
             flat[key] = value
     if args.discrete:
         flat["env_kwargs.continuous"] = False
+    if args.sweeps:
+        sweep = {}
+        for text in args.sweeps:
+            key, values = parse_override(text)
+            sweep[key] = values if isinstance(values, (list, str)) else [values]
+        flat["sweep"] = sweep
     return flat
 
 
@@ -152,8 +161,16 @@ def _train(args, **run_kwargs) -> int:
         return 3
     s = res["summary"]
     seeds = f"{s['seeds']} seed" + ("s" if s["seeds"] != 1 else "")
-    line = (f"done: {s['env']}/{s['algo']} {seeds} x {s['total_steps']:,} steps | "
-            f"final eval team return {s['final_eval_return_mean']:.2f} ± {s['final_eval_return_ci95']:.2f} (95% CI)")
+    for p in s.get("sweep_points", []):   # a sweep: one line per point, then the done line
+        at = ", ".join(f"{k}={v:g}" for k, v in p["values"].items())
+        print(f"point {p['point']} ({at}): final eval team return {p['final_eval_return_mean']:.2f} ± "
+              f"{p['final_eval_return_ci95']:.2f} (95% CI)")
+    line = f"done: {s['env']}/{s['algo']} {seeds} x {s['total_steps']:,} steps"
+    if "sweep_points" in s:
+        line += f" x {len(s['sweep_points'])} sweep points"
+    else:
+        line += (f" | final eval team return {s['final_eval_return_mean']:.2f} ± {s['final_eval_return_ci95']:.2f} "
+                 f"(95% CI)")
     if "final_eval_normalized_return_mean" in s:
         line += f" | normalized {s['final_eval_normalized_return_mean']:.3f}"
     if s["resumed_from_iteration"]:

@@ -2,22 +2,29 @@
 
 Per-environment defaults (HARL's MPE settings etc.) live in ``pemjax/configs/<env>.toml``; code
 holds only generic defaults. ``load_config(env, algo, overrides)`` resolves: dataclass defaults <
-algorithm defaults < env file < explicit overrides.
+env file < algorithm defaults (``ALGO_DEFAULTS``) < the env file's ``[algo.<name>]`` table <
+explicit overrides.
 """
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Tuple
 
 from pemjax.algorithms import ALGOS  # one definition each: the algorithm families' names
 from pemjax.pem import PEM_MODES, PEM_ROLES  # and the PEM module's modes and roles
 
 CONFIG_DIR = Path(__file__).parent / "configs"
+
+#: float hyperparameters that change neither shapes nor control flow: ``sweep`` may trace them
+SWEEPABLE = ("clip", "entropy_coef", "gamma", "gae_lambda", "actor_lr", "critic_lr", "adam_eps", "max_grad_norm",
+             "huber_delta", "value_loss_coef", "kl_threshold", "backtrack_coeff", "accept_ratio", "cg_damping",
+             "pem.beta", "pem.beta0", "pem.coef")
 
 ACTIVATIONS = ("relu", "tanh")
 
@@ -73,6 +80,17 @@ class Config:
     #: HARL's Gaussian std parametrisation: std = sigmoid(log_std / std_x) * std_y, log_std init std_x
     std_x_coef: float = 1.0
     std_y_coef: float = 0.5
+    #: HATRPO's trust region (HARL's definition and defaults; MPE files set kl_threshold 0.005):
+    #: the mean KL(old || new) a step may reach, the backtracking line search (ls_step fractions
+    #: backtrack_coeff**k; accept when the improvement exceeds accept_ratio x the expected one), and
+    #: the conjugate gradient on the damped Fisher-vector product
+    kl_threshold: float = 0.01
+    ls_step: int = 10
+    backtrack_coeff: float = 0.8
+    accept_ratio: float = 0.5
+    cg_iters: int = 10
+    cg_damping: float = 0.1
+    cg_residual_tol: float = 1e-10
     huber_delta: float = 10.0
     use_huber: bool = True
     value_clip: bool = True
@@ -88,6 +106,11 @@ class Config:
     #: None (default) = the multiple of eval_every nearest to 50
     checkpoint_every: Optional[int] = None
     pem: PEMConfig = field(default_factory=PEMConfig)
+    #: a hyperparameter sweep: dotted key -> values (only ``SWEEPABLE`` keys, which change neither
+    #: shapes nor control flow). Every point of the grid (the product of the lists: keys in sorted
+    #: order, each key's values in the order given) x every seed trains in the same compiled call,
+    #: the values traced; {} = no sweep
+    sweep: Mapping[str, Tuple[float, ...]] = field(default_factory=dict)
 
     # ---- derived ---------------------------------------------------------------------------
     @property
@@ -105,9 +128,25 @@ class Config:
             return self.eval_every * max(1, round(50 / self.eval_every))
         return self.checkpoint_every
 
+    def sweep_points(self) -> List[Dict[str, float]]:
+        """The grid of ``sweep`` as a list of ``{key: value}`` points ([{}] without a sweep)."""
+        keys = sorted(self.sweep)
+        return [dict(zip(keys, values)) for values in itertools.product(*(self.sweep[k] for k in keys))]
+
+    @property
+    def num_runs(self) -> int:
+        """Trained runs: seeds x sweep points (run r is point r // seeds, seed r % seeds)."""
+        return self.seeds * len(self.sweep_points())
+
+    def at_point(self, point: Mapping[str, Any]) -> "Config":
+        """This config with the dotted ``point`` values set (and no sweep)."""
+        top = {k: v for k, v in point.items() if not k.startswith("pem.")}
+        pem = {k.removeprefix("pem."): v for k, v in point.items() if k.startswith("pem.")}
+        return dataclasses.replace(self, sweep={}, pem=dataclasses.replace(self.pem, **pem), **top)
+
     @property
     def sequential(self) -> bool:
-        return self.algo_base in ("happo", "haa2c")
+        return self.algo_base in ("happo", "haa2c", "hatrpo")
 
     @property
     def algo_base(self) -> str:
@@ -117,19 +156,23 @@ class Config:
         d = dataclasses.asdict(self)
         d["env_kwargs"] = dict(self.env_kwargs)
         d["hidden"] = list(self.hidden)
+        d["sweep"] = {k: list(v) for k, v in self.sweep.items()}
         return d
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
 
 
-# Algorithm defaults: the PEM variants switch PEM on with the paper's reading (scalar, Eq. 15).
+# Algorithm defaults: the PEM variants switch PEM on with the paper's reading (scalar, Eq. 15);
+# HATRPO has no entropy bonus in HARL (PEM+HATRPO keeps entropy_coef for PEM's warm start).
 ALGO_DEFAULTS: Dict[str, Dict[str, Any]] = {
     "happo": {"pem": {"mode": "off"}},
     "haa2c": {"pem": {"mode": "off"}},
+    "hatrpo": {"pem": {"mode": "off"}, "entropy_coef": 0.0},
     "mappo": {"pem": {"mode": "off"}},
     "pem_happo": {"pem": {"mode": "scalar"}},
     "pem_haa2c": {"pem": {"mode": "scalar"}},
+    "pem_hatrpo": {"pem": {"mode": "scalar"}},
     "pem_mappo": {"pem": {"mode": "scalar"}},
 }
 
@@ -206,6 +249,8 @@ def _apply(base, overrides: Mapping[str, Any], prefix: str = ""):
             if not isinstance(value, Mapping):
                 _fail(full, value, "expected a table of environment keywords")
             changes[key] = dict(value)
+        elif key == "sweep":
+            changes[key] = _parse_sweep(value)
         elif key == "hidden":
             if isinstance(value, str):
                 value = [v for v in value.replace(",", " ").split() if v]
@@ -222,8 +267,37 @@ def _apply(base, overrides: Mapping[str, Any], prefix: str = ""):
     return dataclasses.replace(base, **changes)
 
 
+def _parse_sweep(value: Any) -> Dict[str, Tuple[float, ...]]:
+    """``{"pem.beta": [0, 0.5]}`` (or the values as a comma string) -> ``{"pem.beta": (0.0, 0.5)}``."""
+    if not isinstance(value, Mapping):
+        _fail("sweep", value, "expected a table of KEY = [values], e.g. --sweep pem.beta=0,0.5,0.9")
+    out = {}
+    for key, values in value.items():
+        if key not in SWEEPABLE:
+            _fail(f"sweep.{key}", values, f"a sweep key must change neither shapes nor control flow; sweepable: "
+                                          f"{', '.join(SWEEPABLE)}")
+        if isinstance(values, str):
+            values = [v for v in values.split(",") if v.strip()]
+        elif isinstance(values, (int, float)) and not isinstance(values, bool):
+            values = [values]
+        if not isinstance(values, (list, tuple)) or not values:
+            _fail(f"sweep.{key}", values, "expected a non-empty list of numbers, e.g. 0,0.5,0.9")
+        out[key] = tuple(_coerce(f"sweep.{key}", v, float) for v in values)
+    return out
+
+
 def validate(cfg: Config) -> Config:
-    """Raise ConfigError naming the first impossible value. Cheap: imports envs only."""
+    """Raise ConfigError naming the first impossible value. Cheap: imports envs only. With a sweep,
+    every point of its grid is checked."""
+    if cfg.sweep:
+        _parse_sweep(dict(cfg.sweep))
+        for point in cfg.sweep_points():
+            try:
+                validate(cfg.at_point(point))
+            except ConfigError as e:
+                at = ", ".join(f"{k}={v:g}" for k, v in point.items())
+                raise ConfigError(f"{e} (at sweep point {at})") from None
+        return cfg
     import envs
 
     if cfg.env not in envs.registered():
@@ -245,10 +319,22 @@ def validate(cfg: Config) -> Config:
         v = getattr(cfg, key)
         if v < 1:
             _fail(key, v, "must be a positive integer (>= 1)")
-    for key in ("actor_lr", "critic_lr", "adam_eps", "max_grad_norm", "huber_delta", "std_x_coef", "std_y_coef"):
+    for key in ("actor_lr", "critic_lr", "adam_eps", "max_grad_norm", "huber_delta", "std_x_coef", "std_y_coef",
+                "kl_threshold"):
         v = getattr(cfg, key)
         if not (v > 0 and math.isfinite(v)):
             _fail(key, v, "must be a finite number > 0")
+    for key in ("ls_step", "cg_iters"):
+        if getattr(cfg, key) < 1:
+            _fail(key, getattr(cfg, key), "must be a positive integer (>= 1)")
+    if not (0 < cfg.backtrack_coeff < 1):
+        _fail("backtrack_coeff", cfg.backtrack_coeff, "must lie in (0, 1)")
+    for key in ("accept_ratio", "cg_damping", "cg_residual_tol"):
+        v = getattr(cfg, key)
+        if not (v >= 0 and math.isfinite(v)):
+            _fail(key, v, "must be a finite number >= 0")
+    if cfg.algo_base == "hatrpo" and cfg.pem.mode == "gradient":
+        _fail("pem.mode", cfg.pem.mode, "hatrpo takes one trust-region step on a scalar objective: use off or scalar")
     if not (0 < cfg.clip < 1):
         _fail("clip", cfg.clip, "must lie in (0, 1)")
     for key in ("gamma", "gae_lambda"):
@@ -311,14 +397,15 @@ def env_defaults(env: str) -> Dict[str, Any]:
 
 def load_config(env: str = "spread", algo: str = "pem_happo", overrides: Optional[Mapping[str, Any]] = None,
                 check: bool = True) -> Config:
-    """Resolve a config: defaults < algorithm defaults < env file < overrides; then validate."""
+    """Resolve a config: defaults < env file < algorithm defaults < the env file's ``[algo.<name>]``
+    table < overrides; then validate."""
     cfg = Config()
     cfg = _apply(cfg, {"env": env, "algo": algo})
-    if algo in ALGO_DEFAULTS:
-        cfg = _apply(cfg, ALGO_DEFAULTS[algo])
     file_values = env_defaults(env)
     algo_specific = file_values.pop("algo", {}) if isinstance(file_values.get("algo"), Mapping) else {}
     cfg = _apply(cfg, file_values)
+    if algo in ALGO_DEFAULTS:
+        cfg = _apply(cfg, ALGO_DEFAULTS[algo])
     if algo in algo_specific:
         cfg = _apply(cfg, algo_specific[algo])
     if overrides:

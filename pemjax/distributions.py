@@ -54,3 +54,18 @@ def categorical_entropy(logits, mask):
 
 def categorical_mode(logits, mask):
     return jnp.argmax(masked_logits(logits, mask), axis=-1)
+
+
+def gaussian_kl(mean0, std0, mean1, std1, mask):
+    """``KL(N(mean0, std0) || N(mean1, std1))`` summed over the valid action dimensions."""
+    var_ratio = jnp.square(std0 / std1)
+    t = jnp.square((mean0 - mean1) / std1)
+    kl = 0.5 * (var_ratio + t - 1.0 - jnp.log(var_ratio))
+    return jnp.sum(jnp.where(mask, kl, 0.0), axis=-1)
+
+
+def categorical_kl(logits0, logits1, mask):
+    """``KL(p0 || p1)`` of two categoricals over the valid actions."""
+    logp0 = jax.nn.log_softmax(masked_logits(logits0, mask), axis=-1)
+    logp1 = jax.nn.log_softmax(masked_logits(logits1, mask), axis=-1)
+    return jnp.sum(jnp.where(mask, jnp.exp(logp0) * (logp0 - logp1), 0.0), axis=-1)

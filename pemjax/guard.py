@@ -2,7 +2,7 @@
 the run before anything of that chunk is written."""
 from __future__ import annotations
 
-from typing import Dict, Optional, Sequence, Tuple
+from typing import Callable, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -16,7 +16,7 @@ PARAMS = "nonfinite_params"
 
 
 def find_nonfinite(met: Dict[str, np.ndarray], guarded: Sequence[str]) -> Optional[Tuple[int, int, str]]:
-    """The first (iteration, seed, quantity) among ``guarded`` metrics (``[seeds, iters, ...]``
+    """The first (iteration, run, quantity) among ``guarded`` metrics (``[runs, iters, ...]``
     arrays) and the engine's ``nonfinite_params`` that is not finite. Within one iteration the
     quantity listed first wins (losses before gradients before parameters)."""
     first = None
@@ -25,7 +25,7 @@ def find_nonfinite(met: Dict[str, np.ndarray], guarded: Sequence[str]) -> Option
             continue
         v = np.asarray(met[name])
         bad = (v != 0) if name == PARAMS else ~np.isfinite(v)
-        bad = bad.reshape(bad.shape[0], bad.shape[1], -1).any(axis=-1)   # [seeds, iters]
+        bad = bad.reshape(bad.shape[0], bad.shape[1], -1).any(axis=-1)   # [runs, iters]
         if bad.any():
             seeds, cols = np.nonzero(bad)
             j = int(cols.min())
@@ -36,15 +36,17 @@ def find_nonfinite(met: Dict[str, np.ndarray], guarded: Sequence[str]) -> Option
     return first
 
 
-def check(met: Dict[str, np.ndarray], guarded: Sequence[str], last_good: Optional[int], ckpt_dir) -> None:
-    """Raise ``NonFiniteError`` naming the first non-finite quantity, its iteration and seed, and
-    the last good checkpoint (``last_good`` iteration under ``ckpt_dir``, or None)."""
+def check(met: Dict[str, np.ndarray], guarded: Sequence[str], last_good: Optional[int], ckpt_dir,
+          describe: Callable[[int], str] = lambda run: f"seed {run}") -> None:
+    """Raise ``NonFiniteError`` naming the first non-finite quantity, its iteration and run
+    (``describe(run)``: "seed s", in a sweep "point p seed s"), and the last good checkpoint
+    (``last_good`` iteration under ``ckpt_dir``, or None)."""
     bad = find_nonfinite(met, guarded)
     if bad is None:
         return
-    it, seed, what = bad
+    it, run, what = bad
     where = (f"the last good checkpoint {ckpt_dir / str(last_good)} (iteration {last_good}) is intact"
              if last_good else "no checkpoint was saved before it")
-    raise NonFiniteError(f"non-finite {what} at iteration {it}, seed {seed}: training stopped and "
+    raise NonFiniteError(f"non-finite {what} at iteration {it}, {describe(run)}: training stopped and "
                          f"nothing after iteration {last_good or 0} was saved; {where}; fix the config "
                          f"(e.g. lower actor_lr/critic_lr) and start a new run")

@@ -1,4 +1,4 @@
-"""``metrics.jsonl``: one JSON line per (iteration, seed), the evaluation merged into the lines of
+"""``metrics.jsonl``: one JSON line per (iteration, run), the evaluation merged into the lines of
 evaluation iterations, keys sorted, non-finite numbers written as null."""
 from __future__ import annotations
 
@@ -35,14 +35,17 @@ def _num(v):
 class MetricsLog:
     """The run's ``metrics.jsonl`` (or only its evaluations in memory when ``path`` is None).
 
-    Rewritten atomically after every chunk (copy + append + rename), so a crash leaves the previous
-    or the new file, never a torn one. On resume (``start`` > 0) it is cut back to the checkpoint's
-    iteration (a crash after a chunk's metrics but before its checkpoint) after checking that every
-    (iteration, seed) up to it is there exactly once; a damaged file is a ``CheckpointError``."""
+    One line per (iteration, run); a run is a seed (``"seed"``) and, in a sweep (``points`` > 1),
+    a sweep point (``"point"``, the index into the config's ``sweep_points()``); run r is point
+    r // seeds, seed r % seeds. Rewritten atomically after every chunk (copy + append + rename), so
+    a crash leaves the previous or the new file, never a torn one. On resume (``start`` > 0) it is
+    cut back to the checkpoint's iteration (a crash after a chunk's metrics but before its
+    checkpoint) after checking that every (iteration, run) up to it is there exactly once; a
+    damaged file is a ``CheckpointError``."""
 
-    def __init__(self, path: Optional[Path], seeds: int, start: int = 0):
-        self.path, self.seeds = path, seeds
-        self.evals: Dict[int, Dict[int, Dict[str, Any]]] = {}    # iteration -> seed -> eval row
+    def __init__(self, path: Optional[Path], seeds: int, start: int = 0, points: int = 1):
+        self.path, self.seeds, self.points = path, seeds, points
+        self.evals: Dict[int, Dict[int, Dict[str, Any]]] = {}    # iteration -> run -> eval row
         if path is None or not path.exists():
             if start and path is not None:
                 raise CheckpointError(f"{path} is missing but the checkpoint is at iteration {start}; "
@@ -54,39 +57,48 @@ class MetricsLog:
         for n, line in enumerate(path.read_text().splitlines(), 1):
             try:
                 row = json.loads(line)
-                key = (int(row["iteration"]), int(row["seed"]))
+                key = (int(row["iteration"]), int(row.get("point", 0)) * seeds + int(row["seed"]))
             except (ValueError, KeyError, TypeError):
                 raise CheckpointError(f"{path} line {n} is unreadable; the run directory is damaged") from None
             if key[0] > start:
                 continue   # written after the checkpoint we resume from: that chunk runs again
             if key in seen:
-                raise CheckpointError(f"{path} has iteration {key[0]} seed {key[1]} twice; the run directory is damaged")
+                raise CheckpointError(f"{path} has iteration {key[0]} {self.describe(key[1])} twice; "
+                                      f"the run directory is damaged")
             seen.add(key)
             kept.append(line)
             if "eval_return" in row:
                 self.evals.setdefault(key[0], {})[key[1]] = {k: v for k, v in row.items() if _is_eval_key(k)}
-        expected = {(i, s) for i in range(1, start + 1) for s in range(seeds)}
+        expected = {(i, r) for i in range(1, start + 1) for r in range(seeds * points)}
         if seen != expected:
-            missing = sorted(expected - seen)[:1]
+            it, run = min(expected - seen) if expected - seen else min(seen - expected)
             raise CheckpointError(f"{path} does not hold every (iteration, seed) up to the checkpoint's iteration "
-                                  f"{start} (first missing: {missing}); the run directory is damaged")
+                                  f"{start} (first missing or extra: iteration {it} {self.describe(run)}); "
+                                  f"the run directory is damaged")
         atomic_write(path, "".join(line + "\n" for line in kept))
 
+    def describe(self, run: int) -> str:
+        """``"seed s"``, or ``"point p seed s"`` in a sweep."""
+        p, s = divmod(run, self.seeds)
+        return f"point {p} seed {s}" if self.points > 1 else f"seed {s}"
+
     def append(self, met: Dict[str, np.ndarray], ev: Dict[str, np.ndarray]) -> None:
-        """One chunk's metrics ``[seeds, iters, ...]`` and evaluations ``[seeds, evals, ...]``."""
-        its = np.asarray(met["iteration"])            # [seeds, iters]
-        ev_its = np.asarray(ev["eval_iteration"])     # [seeds, evals]
+        """One chunk's metrics ``[runs, iters, ...]`` and evaluations ``[runs, evals, ...]``."""
+        its = np.asarray(met["iteration"])            # [runs, iters]
+        ev_its = np.asarray(ev["eval_iteration"])     # [runs, evals]
         lines = []
         for j in range(its.shape[1]):
-            for s in range(its.shape[0]):
-                row = {k: jsonable(v[s, j]) for k, v in met.items()}
-                it = int(its[s, j])
-                hit = np.nonzero(ev_its[s] == it)[0]
+            for r in range(its.shape[0]):
+                row = {k: jsonable(v[r, j]) for k, v in met.items()}
+                it = int(its[r, j])
+                hit = np.nonzero(ev_its[r] == it)[0]
                 if hit.size:
-                    erow = {k: jsonable(v[s, hit[0]]) for k, v in ev.items()}
+                    erow = {k: jsonable(v[r, hit[0]]) for k, v in ev.items()}
                     row.update(erow)
-                    self.evals.setdefault(it, {})[s] = erow
-                row["seed"] = s
+                    self.evals.setdefault(it, {})[r] = erow
+                point, row["seed"] = divmod(r, self.seeds)
+                if self.points > 1:
+                    row["point"] = point
                 lines.append(json.dumps(row, sort_keys=True) + "\n")
         if self.path is not None:
             atomic_append(self.path, lines)
@@ -99,8 +111,8 @@ class MetricsLog:
         return float(np.mean([r["eval_return"] for r in self.evals[max(self.evals)].values()]))
 
     def eval_arrays(self) -> Dict[str, np.ndarray]:
-        """Every evaluation so far as ``[seeds, evals]`` arrays (eval_return, env_steps, ...)."""
+        """Every evaluation so far as ``[runs, evals]`` arrays (eval_return, env_steps, ...)."""
         its = sorted(self.evals)
         keys = self.evals[its[0]][0].keys() if its else ()
-        return {k: np.array([[_num(self.evals[i][s].get(k)) for i in its] for s in range(self.seeds)])
-                for k in keys}
+        runs = range(self.seeds * self.points)
+        return {k: np.array([[_num(self.evals[i][r].get(k)) for i in its] for r in runs]) for k in keys}

@@ -147,3 +147,9 @@ class Policy:
         if self.continuous:
             return D.gaussian_entropy(std, amask)
         return D.categorical_entropy(out, amask)
+
+    def kl(self, out0, std0, out1, std1, amask):
+        """``KL(pi_0 || pi_1)`` per sample, over the valid action entries."""
+        if self.continuous:
+            return D.gaussian_kl(out0, std0, out1, std1, amask)
+        return D.categorical_kl(out0, out1, amask)

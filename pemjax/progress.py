@@ -16,8 +16,9 @@ from pemjax.config import Config
 
 
 class Progress:
-    """tqdm bar over iterations; an iteration counts once every seed has reported it. Shows env
-    steps/s (all seeds), the mean training return of the iteration and the last evaluation."""
+    """tqdm bar over iterations; an iteration counts once every run (seed x sweep point) has
+    reported it. Shows env steps/s (all runs), the mean training return of the iteration and the
+    last evaluation."""
 
     def __init__(self, cfg: Config, steps_per_iteration: int, initial: int = 0):
         from tqdm.auto import tqdm
@@ -29,7 +30,7 @@ class Progress:
         self.initial = initial
         self.last_eval: Optional[float] = None
         self.bar = tqdm(total=cfg.num_iterations, initial=initial, unit="it", dynamic_ncols=True, file=sys.stderr,
-                        desc=f"{cfg.env}/{cfg.algo} x{cfg.seeds}")
+                        desc=f"{cfg.env}/{cfg.algo} x{cfg.num_runs}")
 
     def __call__(self, kind: str, seed, metrics: Dict[str, Any]) -> None:
         if kind != "iter":
@@ -40,12 +41,12 @@ class Progress:
             self.counts[it] = self.counts.get(it, 0) + 1
             if math.isfinite(ret):
                 self.returns.setdefault(it, []).append(ret)
-            if self.counts[it] < self.cfg.seeds:
+            if self.counts[it] < self.cfg.num_runs:
                 return
             del self.counts[it]
             rets = self.returns.pop(it, [])
             elapsed = max(time.perf_counter() - self.start, 1e-9)
-            rate = (it - self.initial) * self.steps_per_iteration * self.cfg.seeds / elapsed
+            rate = (it - self.initial) * self.steps_per_iteration * self.cfg.num_runs / elapsed
             post = {"steps/s": f"{rate:,.0f}"}
             if rets:
                 post["return"] = f"{np.mean(rets):.2f}"

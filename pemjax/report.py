@@ -11,42 +11,64 @@ from pemjax.config import Config
 from pemjax.stats import mean_ci95
 
 
-def summary(cfg: Config, ev: Dict[str, np.ndarray], steps_per_iteration: int, **timing: Any) -> Dict[str, Any]:
-    """Final evaluation over seeds (mean, std, 95% CI, per seed; normalized return if the env
-    reports one) and the run's identity, followed by ``timing`` (wall/compile/run seconds, ...)."""
-    final = ev["eval_return"][:, -1]
-    out = {
-        "env": cfg.env, "algo": cfg.algo, "seeds": cfg.seeds, "total_steps": cfg.num_iterations * steps_per_iteration,
-        "final_eval_return_mean": float(np.mean(final)),
-        "final_eval_return_std": float(np.std(final)),
-        "final_eval_return_ci95": float(mean_ci95(final)[1]),
-        "final_eval_return_per_seed": [float(v) for v in final],
-        **timing,
-    }
+def _finals(ev: Dict[str, np.ndarray], rows) -> Dict[str, Any]:
+    """Final evaluation over the runs ``rows`` (their seeds): mean, std, 95% CI, per seed, and the
+    normalized return when the env reports one."""
+    final = ev["eval_return"][rows, -1]
+    out = {"final_eval_return_mean": float(np.mean(final)), "final_eval_return_std": float(np.std(final)),
+           "final_eval_return_ci95": float(mean_ci95(final)[1]),
+           "final_eval_return_per_seed": [float(v) for v in final]}
     if "eval_normalized_return" in ev:
-        fn = ev["eval_normalized_return"][:, -1]
+        fn = ev["eval_normalized_return"][rows, -1]
         out["final_eval_normalized_return_mean"] = float(np.mean(fn))
         out["final_eval_normalized_return_std"] = float(np.std(fn))
     return out
 
 
+def summary(cfg: Config, ev: Dict[str, np.ndarray], steps_per_iteration: int, **timing: Any) -> Dict[str, Any]:
+    """The run's identity and final evaluation over seeds (``_finals``), followed by ``timing``
+    (wall/compile/run seconds, ...). With a sweep the final evaluation is given per point, under
+    ``sweep_points`` (``[{"point", "values", final_*...}]``), instead of over all runs."""
+    head = {"env": cfg.env, "algo": cfg.algo, "seeds": cfg.seeds,
+            "total_steps": cfg.num_iterations * steps_per_iteration}
+    if not cfg.sweep:
+        finals = _finals(ev, slice(None))
+        normalized = {k: finals.pop(k) for k in list(finals) if "normalized" in k}
+        return {**head, **finals, **timing, **normalized}
+    s = cfg.seeds
+    points = [{"point": p, "values": values, **_finals(ev, slice(p * s, (p + 1) * s))}
+              for p, values in enumerate(cfg.sweep_points())]
+    return {**head, "sweep": {k: list(v) for k, v in cfg.sweep.items()}, "sweep_points": points, **timing}
+
+
 def plot_curve(ev: Dict[str, np.ndarray], cfg: Config, path: Path) -> None:
-    """Deterministic evaluation return per seed, their mean and its 95% CI (Student t)."""
+    """Deterministic evaluation return per seed, their mean and its 95% CI (Student t); with a
+    sweep, one mean ± CI line per point."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     x = ev["env_steps"][0]
-    mean, ci = mean_ci95(ev["eval_return"], axis=0)
     fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
-    for i, curve in enumerate(ev["eval_return"]):
-        ax.plot(x, curve, lw=0.8, alpha=0.35, color="C0", label="seeds" if i == 0 else None)
-    ax.plot(x, mean, lw=2, color="C0", label=f"{cfg.algo} (mean of {cfg.seeds} seeds)")
-    ax.fill_between(x, mean - ci, mean + ci, alpha=0.25, label="95% CI")
+    if cfg.sweep:
+        s = cfg.seeds
+        for p, values in enumerate(cfg.sweep_points()):
+            mean, ci = mean_ci95(ev["eval_return"][p * s:(p + 1) * s], axis=0)
+            label = ", ".join(f"{k}={v:g}" for k, v in values.items())
+            line, = ax.plot(x, mean, lw=1.5, label=label)
+            ax.fill_between(x, mean - ci, mean + ci, alpha=0.15, color=line.get_color())
+        ax.set_title(f"{cfg.env} — {cfg.algo}, sweep (mean ± 95% CI of {s} seeds)")
+        ax.legend(loc="lower right", fontsize=7)
+    else:
+        mean, ci = mean_ci95(ev["eval_return"], axis=0)
+        for i, curve in enumerate(ev["eval_return"]):
+            ax.plot(x, curve, lw=0.8, alpha=0.35, color="C0", label="seeds" if i == 0 else None)
+        ax.plot(x, mean, lw=2, color="C0", label=f"{cfg.algo} (mean of {cfg.seeds} seeds)")
+        ax.fill_between(x, mean - ci, mean + ci, alpha=0.25, label="95% CI")
+        ax.set_title(f"{cfg.env} — {cfg.algo}")
+        ax.legend(loc="lower right")
     ax.set_xlabel("environment steps per seed")
     ax.set_ylabel("eval team return")
-    ax.set_title(f"{cfg.env} — {cfg.algo}")
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
     fig.tight_layout()
     save_figure(fig, path)

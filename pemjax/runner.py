@@ -1,6 +1,7 @@
 """The host loop of a training run: chunks of the engine, and after each one the small pieces
 that look at it (NaN guard, metrics log, progress bar, checkpoint); then summary, parameters and
-curve. Every file is written atomically (``pemjax.atomic``)."""
+curve. Every file is written atomically (``pemjax.atomic``). The runs are the config's seeds, times
+its sweep points (``pemjax.devices``)."""
 from __future__ import annotations
 
 import time
@@ -14,7 +15,7 @@ from pemjax import checkpoint as ckpt
 from pemjax import guard, report
 from pemjax.atomic import atomic_write
 from pemjax.config import Config
-from pemjax.devices import seed_ids, seed_keys, seed_sharding
+from pemjax.devices import run_ids, run_sharding, seed_keys
 from pemjax.guard import NonFiniteError
 from pemjax.metrics_log import MetricsLog
 from pemjax.progress import Progress
@@ -40,7 +41,7 @@ def new_run_dir(root: Path, cfg: Config) -> Path:
 
 def _restore(chunks: CompiledChunks, ckpt_dir: Path, start: int, keys, cfg: Config):
     """The stacked state of checkpoint ``start`` and its meta, onto the run's seed sharding."""
-    target = ckpt.abstract_like(jax.eval_shape(chunks.init, keys), seed_sharding(cfg))
+    target = ckpt.abstract_like(jax.eval_shape(chunks.init, keys), run_sharding(cfg))
     state, meta = ckpt.restore(ckpt_dir, start, target)
     held = int(np.asarray(state.iteration)[0])
     if held != start:
@@ -53,7 +54,8 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
                  plot: bool = True, resume: Optional[Path] = None, events: Sequence[Event] = (),
                  wrap_step: Optional[Callable[[Step], Step]] = None,
                  family: Optional[Callable] = None) -> Dict[str, Any]:
-    """Train ``cfg.seeds`` seeds at once, chunk by chunk (``cfg.chunk_iterations``), writing the run
+    """Train all runs (``cfg.seeds`` seeds x the sweep points) at once, chunk by chunk
+    (``cfg.chunk_iterations``), writing the run
     directory (under ``out_root``, or ``resume``) and a checkpoint after every chunk.
 
     ``resume``: an existing run directory to continue from its newest valid checkpoint (``cfg``
@@ -73,16 +75,16 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
         ckpt.verify(run_dir / "checkpoints", start)   # before anything is rewritten
     bar: Optional[Progress] = None   # opened once the run directory exists; the callback reads it then
     engine = Engine(cfg, callback=(lambda *a: bar(*a)) if progress else None, wrap_step=wrap_step, family=family)
-    chunks = CompiledChunks(engine)   # env, networks, validation: fails before any file exists
+    chunks = CompiledChunks(engine, run_sharding(cfg))   # env, networks, validation: fails before any file
     if run_dir is None and out_root is not None:
         run_dir = new_run_dir(out_root, cfg)
         atomic_write(run_dir / "config.json", cfg.to_json())
     ckpt_dir = run_dir / "checkpoints" if run_dir else None
     checkpointing = run_dir is not None and cfg.chunk_iterations > 0
 
-    keys, ids = seed_keys(cfg), seed_ids(cfg)
+    keys, ids = seed_keys(cfg), run_ids(cfg)
     state, meta = _restore(chunks, ckpt_dir, start, keys, cfg) if start else (chunks.init(keys), {})
-    log = MetricsLog(run_dir / "metrics.jsonl" if run_dir else None, cfg.seeds, start)
+    log = MetricsLog(run_dir / "metrics.jsonl" if run_dir else None, cfg.seeds, start, len(cfg.sweep_points()))
     if progress:
         bar = Progress(cfg, engine.algo.steps_per_iteration, initial=start)
         bar.last_eval = log.last_eval_return
@@ -95,7 +97,8 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
             state, met, ev = jax.block_until_ready(fn(state, ids))
             run_s += time.perf_counter() - t0
             met, ev = jax.device_get((met, ev))
-            guard.check(met, engine.algo.guarded, ckpt.latest(ckpt_dir) if checkpointing else None, ckpt_dir)
+            guard.check(met, engine.algo.guarded, ckpt.latest(ckpt_dir) if checkpointing else None, ckpt_dir,
+                        log.describe)
             log.append(met, ev)
             mets.append(met)
             n_done += int(np.asarray(met["iteration"]).shape[1])
@@ -119,7 +122,7 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
         cfg, ev, steps, wall_time_s=time.perf_counter() - t_start, compile_time_s=chunks.compile_time_s,
         run_time_s=run_s,
         # None when a resumed run had nothing left to do
-        steps_per_second=n_done * steps * cfg.seeds / run_s if run_s > 0 else None,
+        steps_per_second=n_done * steps * cfg.num_runs / run_s if run_s > 0 else None,
         resumed_from_iteration=start, chunks=len(plan), devices=jax.device_count(), platform=jax.default_backend())
     if run_dir:
         import json

@@ -3,7 +3,7 @@
 ``Engine(cfg)`` builds the environment and the algorithm family of ``cfg.algo`` (any object of
 the protocol in ``pemjax.algorithms.base``) and owns everything generic:
 
-- ``step(state, seed_index)``: the family's ``iteration`` plus the engine's own metrics
+- ``step_for(hp)(state, seed_index)``: the family's ``iteration`` plus the engine's own metrics
   (``iteration``, ``env_steps``, ``nonfinite_params`` for the NaN guard);
 - ``evaluate(params, key)``: the deterministic policy on ``eval_episodes`` fresh episodes;
 - ``chunk(n_blocks, rem)``: ``n_blocks`` evaluation blocks of ``eval_every`` iterations (then one
@@ -49,8 +49,8 @@ class Engine:
 
     ``callback`` (optional) receives every iteration's and evaluation's metrics through
     ``jax.debug.callback``; it must not affect results (progress display, timing).
-    ``wrap_step`` (optional) replaces ``step`` by ``wrap_step(step)``, a function of the same
-    signature, inside the compiled loop: instrumentation, or fault injection in tests.
+    ``wrap_step`` (optional) replaces each run's step by ``wrap_step(step)``, a function of the
+    same signature, inside the compiled loop: instrumentation, or fault injection in tests.
     ``family`` (optional) is a class implementing ``pemjax.algorithms.base.Algorithm``, built as
     ``family(cfg, env)``, to train instead of the registered family of ``cfg.algo`` (an
     algorithm of your own, before it is registered)."""
@@ -59,30 +59,56 @@ class Engine:
                  wrap_step: Optional[Callable[[Step], Step]] = None, family: Optional[Callable] = None):
         self.cfg = cfg = validate(cfg)
         self.env = env = make_env(cfg)
-        self.algo = family(cfg, env) if family is not None else algorithms.make(cfg, env)
+        self._family = family if family is not None else (lambda c, e: algorithms.make(c, e))
+        #: the family built from the config (with a sweep: from its first point); static facts
+        #: (shapes, steps_per_iteration, guarded, export) are the same at every point
+        self.algo = self._family(cfg.at_point(cfg.sweep_points()[0]), env)
+        self.sweep_keys = tuple(sorted(cfg.sweep))
         self.callback = callback
         self.every = min(cfg.eval_every, cfg.num_iterations)
-        self.step: Step = wrap_step(self._step) if wrap_step is not None else self._step
+        self._wrap_step = wrap_step
         k = jax.random.PRNGKey(0)
         _, st = jax.eval_shape(env.reset, k)
         info = jax.eval_shape(lambda s: env.step(k, s, env.sample_actions(k))[5], st)
         self.has_normalized_return = "episode_normalized_return" in info
 
-    def init(self, key):
-        return self.algo.init(key)
+    # ---- hyperparameters -----------------------------------------------------------------------
+    def hparams(self) -> Dict[str, np.ndarray]:
+        """The swept values of every run, ``{key: [num_runs]}`` (run r = point r // seeds, seed
+        r % seeds); {} without a sweep."""
+        points, seeds = self.cfg.sweep_points(), self.cfg.seeds
+        return {k: np.repeat(np.array([p[k] for p in points], np.float32), seeds) for k in self.sweep_keys}
 
-    def _step(self, state, seed_index):
-        del seed_index  # the same computation for every seed; wrappers may use it
-        state, metrics = self.algo.iteration(state)
-        metrics = {**metrics, "nonfinite_params": count_nonfinite(self.algo.export(state)),
-                   "iteration": state.iteration, "env_steps": state.iteration * self.algo.steps_per_iteration}
-        return state, metrics
+    def algo_for(self, hp: Dict[str, Any]):
+        """The family with the swept hyperparameters ``hp`` (traced scalars) in place of the
+        config's values; the config's own family when there is no sweep."""
+        if not hp:
+            return self.algo
+        return self._family(self.cfg.at_point(hp), self.env)
+
+    def init(self, key, hp: Optional[Dict[str, Any]] = None):
+        return self.algo_for(hp or {}).init(key)
+
+    def step_for(self, hp: Optional[Dict[str, Any]] = None) -> Step:
+        """The per-run step ``(state, seed_index) -> (state, metrics)`` with hyperparameters ``hp``:
+        the family's iteration plus the engine's metrics, wrapped by ``wrap_step`` if given."""
+        algo = self.algo_for(hp or {})
+
+        def step(state, seed_index):
+            del seed_index  # the same computation for every run; wrappers may use it
+            state, metrics = algo.iteration(state)
+            metrics = {**metrics, "nonfinite_params": count_nonfinite(algo.export(state)),
+                       "iteration": state.iteration, "env_steps": state.iteration * algo.steps_per_iteration}
+            return state, metrics
+
+        return self._wrap_step(step) if self._wrap_step is not None else step
 
     # ---- evaluation ----------------------------------------------------------------------------
-    def evaluate(self, params, key) -> Dict[str, jax.Array]:
-        """Deterministic policy, ``eval_episodes`` fresh episodes: the mean (and std) team return
-        of each environment's first episode, and the normalized return if the env reports one."""
-        env, cfg, policy = self.env, self.cfg, self.algo.policy
+    def evaluate(self, params, key, algo=None) -> Dict[str, jax.Array]:
+        """Deterministic policy (of ``algo``, default the config's family), ``eval_episodes`` fresh
+        episodes: the mean (and std) team return of each environment's first episode, and the
+        normalized return if the env reports one."""
+        env, cfg, policy = self.env, self.cfg, (algo or self.algo).policy
         avail_of = jax.vmap(env.avail_actions) if hasattr(env, "avail_actions") else None
         k_reset, k_run = jax.random.split(key)
         obs, state = jax.vmap(env.reset)(jax.random.split(k_reset, cfg.eval_episodes))
@@ -112,7 +138,8 @@ class Engine:
 
     # ---- the chunk function ----------------------------------------------------------------------
     def chunk(self, n_blocks: int, rem: int):
-        """``chunk(state, seed_index) -> (state, metrics [iters], eval [evals])`` for one seed:
+        """``chunk(state, seed_index, hp={}) -> (state, metrics [iters], eval [evals])`` for one run
+        (``hp``: its swept hyperparameters, traced; see ``hparams``):
         ``n_blocks`` blocks of ``eval_every`` iterations then one of ``rem`` (if > 0), every block
         ending with a deterministic evaluation.
 
@@ -128,10 +155,13 @@ class Engine:
         is_eval[-1] = True
         eval_at = np.flatnonzero(is_eval)
 
-        def chunk(state, seed_index):
+        def chunk(state, seed_index, hp=None):
+            hp = hp or {}
+            algo, step = self.algo_for(hp), self.step_for(hp)
+
             def evaluate(state):
                 k_eval, key = jax.random.split(state.key)
-                ev = self.evaluate(self.algo.policy_params(state), k_eval)
+                ev = self.evaluate(algo.policy_params(state), k_eval, algo)
                 ev["eval_iteration"] = state.iteration
                 ev["env_steps"] = state.iteration * steps
                 if callback is not None:
@@ -144,7 +174,7 @@ class Engine:
                 return state, jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), ev_like)
 
             def one_iter(state, eval_now):
-                state, met = self.step(state, seed_index)
+                state, met = step(state, seed_index)
                 if callback is not None:
                     jax.debug.callback(lambda i, m: callback("iter", i, m), seed_index, met)
                 state, ev = jax.lax.cond(eval_now, evaluate, skip, state)
@@ -158,8 +188,9 @@ class Engine:
 
 
 def make_train(cfg: Config, callback: Optional[Callback] = None, family: Optional[Callable] = None):
-    """Build ``train(key, seed_index=0) -> {"state", "metrics", "eval"}`` (pure, jittable,
-    vmappable): the whole run as one chunk of ``Engine.chunk``.
+    """Build ``train(key, seed_index=0, hp=None) -> {"state", "metrics", "eval"}`` (pure,
+    jittable, vmappable): the whole run as one chunk of ``Engine.chunk``. With a sweep in ``cfg``,
+    vmap over ``hp = train.engine.hparams()`` (one entry per run) as well.
 
     ``metrics``: per-iteration arrays ``[num_iterations]``; ``eval``: arrays ``[num_evals]`` with
     ``eval_iteration``. ``callback(kind, seed_index, metrics)`` (kind "iter" or "eval") is invoked
@@ -170,8 +201,8 @@ def make_train(cfg: Config, callback: Optional[Callback] = None, family: Optiona
     engine = Engine(cfg, callback=callback, family=family)
     chunk = engine.chunk(*divmod(engine.cfg.num_iterations, engine.every))
 
-    def train(key, seed_index=0):
-        state, met, ev = chunk(engine.init(key), seed_index)
+    def train(key, seed_index=0, hp=None):
+        state, met, ev = chunk(engine.init(key, hp), seed_index, hp)
         return {"state": state, "metrics": met, "eval": ev}
 
     train.engine = engine
@@ -202,25 +233,34 @@ def chunk_plan(cfg: Config, start: int = 0) -> List[Tuple[int, int]]:
 
 
 class CompiledChunks:
-    """``Engine.chunk`` vmapped over seeds, jitted, compiled once per chunk shape and reused.
+    """``Engine.chunk`` vmapped over runs (seeds x sweep points), jitted, compiled once per chunk
+    shape and reused.
 
-    ``init(keys)`` builds the stacked state of all seeds; ``run(state, seed_ids, n_blocks, rem)``
-    runs one chunk and returns ``(state, metrics [S, iters], eval [S, evals])``;
-    ``compile_time_s`` sums the compiles so far."""
+    ``init(keys)`` builds the stacked state of all runs (``keys [runs, 2]``); ``run(state, run_ids,
+    n_blocks, rem)`` runs one chunk and returns ``(state, metrics [R, iters], eval [R, evals])``;
+    the runs' swept hyperparameters (``engine.hparams()``) are inputs of the compiled call, so a
+    sweep compiles once. ``compile_time_s`` sums the compiles so far."""
 
-    def __init__(self, engine: Engine):
+    def __init__(self, engine: Engine, sharding=None):
         self.engine = engine
-        self.init = jax.jit(jax.vmap(engine.init))
+        hp = engine.hparams()
+        self.hp = hp if sharding is None else jax.device_put(hp, sharding)
+        init = jax.jit(jax.vmap(engine.init))
+        self.init = (lambda keys: init(keys, self.hp)) if hp else jax.jit(jax.vmap(engine.init))
         self._compiled: Dict[Tuple[int, int], Any] = {}
         self.compile_time_s = 0.0
 
-    def compiled(self, state, seed_ids, n_blocks: int, rem: int):
+    def compiled(self, state, run_ids, n_blocks: int, rem: int):
         if (n_blocks, rem) not in self._compiled:
             t0 = time.perf_counter()
-            fn = jax.jit(jax.vmap(self.engine.chunk(n_blocks, rem)))
-            self._compiled[(n_blocks, rem)] = fn.lower(state, seed_ids).compile()
+            chunk = self.engine.chunk(n_blocks, rem)
+            if self.hp:
+                fn = jax.jit(jax.vmap(chunk)).lower(state, run_ids, self.hp).compile()
+                self._compiled[(n_blocks, rem)] = lambda s, i: fn(s, i, self.hp)
+            else:
+                self._compiled[(n_blocks, rem)] = jax.jit(jax.vmap(chunk)).lower(state, run_ids).compile()
             self.compile_time_s += time.perf_counter() - t0
         return self._compiled[(n_blocks, rem)]
 
-    def run(self, state, seed_ids, n_blocks: int, rem: int):
-        return self.compiled(state, seed_ids, n_blocks, rem)(state, seed_ids)
+    def run(self, state, run_ids, n_blocks: int, rem: int):
+        return self.compiled(state, run_ids, n_blocks, rem)(state, run_ids)

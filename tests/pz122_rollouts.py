@@ -2,7 +2,7 @@
 parity test (tests/test_mpe_v2_parity.py).
 
 Runs under the interpreter of ``.venv-pz122`` (PettingZoo 1.22.3, gymnasium 0.28, numpy < 2; no
-jax, no pemjax): ``python pz122_rollouts.py IN.npz OUT.npz``. ``IN`` holds, per configuration
+jax, no pemjax): ``python pz122_rollouts.py IN.npz OUT.npz`` (or ``--random-return N``, below). ``IN`` holds, per configuration
 ``k``, ``k/task`` ("spread" or "reference"), ``k/continuous``, ``k/kwargs`` (JSON), ``k/seeds``
 ``[E]`` and ``k/actions`` ``[E, T, N, ...]``. For every episode it resets with the seed, records
 the world state (positions and velocities of agents then landmarks, communication states, each
@@ -63,5 +63,26 @@ def main(src, dst):
     np.savez(dst, **result)
 
 
+def random_return(episodes, seed=0):
+    """Mean team return (and its standard error) of uniformly random continuous actions on
+    simple_spread_v2, in PettingZoo 1.22.3's own simulator: ``python pz122_rollouts.py --random-return N``."""
+    pz = simple_spread_v2.parallel_env(continuous_actions=True, max_cycles=25)
+    rng = np.random.default_rng(seed)
+    totals = []
+    for ep in range(episodes):
+        pz.reset(seed=10_000 + ep)
+        total = 0.0
+        while pz.agents:
+            _, r, _, _, _ = pz.step({n: rng.uniform(0, 1, 5).astype(np.float32) for n in pz.agents})
+            total += sum(r.values())
+        totals.append(total)
+    totals = np.asarray(totals)
+    print(f"simple_spread_v2 (PettingZoo 1.22.3), random continuous actions, {episodes} episodes: "
+          f"team return {totals.mean():.2f} (standard error {totals.std(ddof=1) / np.sqrt(episodes):.2f})")
+
+
 if __name__ == "__main__":
-    main(*sys.argv[1:3])
+    if sys.argv[1] == "--random-return":
+        random_return(int(sys.argv[2]))
+    else:
+        main(*sys.argv[1:3])

@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 import jax
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,6 +35,10 @@ def _load(rel: str):
     ("experiments/learning_check.py", ["--seeds", "0"], "positive"),
     ("experiments/learning_check.py", ["--mpe-version", "v4"], "invalid choice"),
     ("experiments/learning_check.py", ["--mpe-version", "v2", "--algos", "happo,pem_mappo"], "no Table 1 figure"),
+    ("experiments/mpe_table1.py", ["--envs", "spread,moon"], "unknown 'moon'"),
+    ("experiments/mpe_table1.py", ["--algos", "happo,ppo"], "unknown 'ppo'"),
+    ("experiments/mpe_table1.py", ["--mpe-version", "v1"], "invalid choice"),
+    ("experiments/mpe_table1.py", ["--seeds", "0"], "positive"),
     ("experiments/mamujoco_study.py", ["--envs", "ant_4x2,spread"], "unknown 'spread'"),
     ("experiments/mamujoco_study.py", ["--algos", "happo,sac"], "unknown 'sac'"),
     ("experiments/mamujoco_study.py", ["--steps", "lots"], "not a number"),
@@ -129,6 +134,41 @@ def test_learning_check_tiny_run(tmp_path, monkeypatch, capsys):
     assert row["met"] == (row["final_mean"] >= -65.0)
     assert (tmp_path / "res" / "learning_check.png").stat().st_size > 0
     assert Path(row["run_dir"]).is_dir() and (Path(row["run_dir"]) / "summary.json").exists()
+
+
+def test_mpe_table1_tiny_run_resume_and_pem_comparison(tmp_path, monkeypatch, capsys):
+    t1 = _load("experiments/mpe_table1.py")
+    real = t1.config_for
+
+    def tiny(env, algo, steps, seeds, version="v2"):
+        cfg = real(env, algo, steps, seeds, version)
+        return dataclasses.replace(cfg, num_envs=2, rollout_len=8, hidden=(8,), eval_episodes=2, eval_every=1)
+
+    monkeypatch.setattr(t1, "config_for", tiny)
+    argv = ["--steps", "32", "--seeds", "3", "--envs", "spread", "--algos", "happo,pem_happo",
+            "--out", str(tmp_path / "res"), "--runs", str(tmp_path / "runs"), "--no-progress"]
+    assert t1.main(argv) == 0
+    res = json.loads((tmp_path / "res" / "mpe_table1_v2.json").read_text())
+    assert res["complete"] and res["mpe_version"] == "v2" and len(res["runs"]) == 2
+    for row in res["runs"]:
+        curve = np.asarray(row["curve_eval_return"])               # [seeds, evals]: 2 iterations, eval each
+        s = row["stats"]
+        assert curve.shape == (3, 2) and s["final"] == pytest.approx(curve[:, -1].mean())
+        assert s["mean"] == pytest.approx(curve.mean()) and s["std"] == pytest.approx(np.std(curve[:, -1], ddof=1))
+        assert s["iqm_ci95"][0] <= s["iqm"] <= s["iqm_ci95"][1]
+    (comp,) = res["pem_comparisons"]
+    assert comp["pem"] == "pem_happo" and comp["base"] == "happo" and comp["env"] == "spread"
+    assert 0 <= comp["ci95"][0] <= comp["p"] <= comp["ci95"][1] <= 1
+    out = capsys.readouterr().out
+    assert "| spread | HAPPO | 3 |" in out and "-61.64 / -71.73 / 10.85" in out and "PEM+HAPPO vs HAPPO" in out
+    assert (tmp_path / "res" / "mpe_table1_v2.png").stat().st_size > 0
+    # --resume keeps finished cells; another budget is refused
+    monkeypatch.setattr(t1._study, "train_row", lambda *a, **k: pytest.fail("--resume retrained a finished cell"))
+    assert t1.main(argv + ["--resume"]) == 0
+    assert json.loads((tmp_path / "res" / "mpe_table1_v2.json").read_text())["runs"] == res["runs"]
+    with pytest.raises(SystemExit):
+        t1.main([a if a != "32" else "64" for a in argv] + ["--resume"])
+    assert "was made with --steps 32 --seeds 3 --mpe-version v2" in capsys.readouterr().err
 
 
 def test_learning_check_on_v2_trains_v2_against_the_papers_figures():

@@ -1,6 +1,8 @@
 """The engine is generic: a toy algorithm family that only implements the protocol of
 ``pemjax.algorithms.base`` (no actor, critic, optimiser or rollout) trains through the same chunk
 function, chunking, checkpoints, NaN guard and host loop as the on-policy family."""
+import json
+
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -31,14 +33,14 @@ class Counter:
     poison_at = 0
 
     def __init__(self, cfg, env):
-        self.env = env
+        self.env, self.scale = env, cfg.entropy_coef   # a hyperparameter, so that sweeps show
 
     def init(self, key):
         return CounterState(w=jnp.zeros((self.env.num_agents,)), key=key, iteration=jnp.zeros((), jnp.int32))
 
     def iteration(self, state):
         key, k = jax.random.split(state.key)
-        w = state.w + jax.random.uniform(k, state.w.shape)
+        w = state.w + self.scale * jax.random.uniform(k, state.w.shape)
         it = state.iteration + 1
         w = jnp.where(it == self.poison_at, jnp.nan, w)
         return (state.replace(w=w, key=key, iteration=it),
@@ -131,3 +133,43 @@ def test_nan_guard_names_the_familys_guarded_metric():
     np.testing.assert_array_equal(met["nonfinite_params"][:, 2:], 3)   # 3 agents' parameters from iteration 3
     with pytest.raises(NonFiniteError, match="non-finite loss at iteration 3, seed 0"):
         check(met, Poisoned.guarded, None, None)
+
+
+def test_a_sweep_trains_every_point_in_one_compile_and_resumes(tmp_path):
+    """Three values of a hyperparameter x 2 seeds: one compiled chunk for all six runs; each point
+    equals a separate run with that value (same seeds); the run directory keeps points apart and
+    resumes from a checkpoint bitwise."""
+    import shutil
+
+    cfg = _cfg(seeds=2, sweep={"entropy_coef": [0.5, 1.0, 2.0]})
+    assert cfg.num_runs == 6
+    res = run_training(cfg, out_root=tmp_path / "runs", progress=False, plot=True, family=Counter)
+    run, w = res["run_dir"], np.asarray(res["output"]["state"].w)          # [6 runs, 3 agents]
+    for p, scale in enumerate((0.5, 1.0, 2.0)):
+        alone = run_training(_cfg(seeds=2, entropy_coef=scale), out_root=None, progress=False, family=Counter)
+        np.testing.assert_allclose(w[2 * p:2 * p + 2], np.asarray(alone["output"]["state"].w), rtol=1e-6)
+    np.testing.assert_allclose(w[4:], 4 * w[:2], rtol=1e-6)   # same seeds: the increments scale with the value
+    rows = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+    assert sorted((r["iteration"], r["point"], r["seed"]) for r in rows) == \
+        [(i, p, s) for i in range(1, 7) for p in range(3) for s in range(2)]
+    summary = json.loads((run / "summary.json").read_text())
+    assert [p["values"] for p in summary["sweep_points"]] == [{"entropy_coef": v} for v in (0.5, 1.0, 2.0)]
+    assert "final_eval_return_mean" not in summary and summary["chunks"] == 3
+    # resume from the checkpoint at iteration 4: bitwise the same files
+    again = tmp_path / "again"
+    shutil.copytree(run, again)
+    shutil.rmtree(again / "checkpoints" / "6")
+    (again / "checkpoints" / "6.manifest.json").unlink()
+    run_training(cfg, progress=False, plot=False, resume=again, family=Counter)
+    assert (again / "params.msgpack").read_bytes() == (run / "params.msgpack").read_bytes()
+    assert (again / "metrics.jsonl").read_bytes() == (run / "metrics.jsonl").read_bytes()
+
+
+def test_sweep_compiles_one_chunk_for_all_points():
+    cfg = _cfg(seeds=2, sweep={"entropy_coef": [0.5, 1.0, 2.0]})
+    chunks = CompiledChunks(Engine(cfg, family=Counter))
+    keys = jnp.tile(jax.random.split(jax.random.PRNGKey(0), 2), (3, 1))
+    state, ids = chunks.init(keys), jnp.arange(6)
+    for n_blocks, rem in chunk_plan(cfg):
+        state, _, _ = chunks.run(state, ids, n_blocks, rem)
+    assert len(chunks._compiled) == 1 and np.asarray(state.w).shape == (6, 3)

@@ -32,6 +32,7 @@ def _run(algo, seeds=2, **over):
     ("pem_happo", {}),
     ("pem_mappo", {"pem": {"mode": "gradient"}, "env_kwargs": {"continuous": False}}),
     ("haa2c", {"env_kwargs": {"continuous": False}, "eval_every": 4}),
+    ("pem_hatrpo", {}),
 ])
 def test_train_runs_deterministic_and_seeds_differ(algo, extra):
     cfg, train, keys = _run(algo, **extra)
@@ -57,9 +58,12 @@ def test_train_runs_deterministic_and_seeds_differ(algo, extra):
     for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(out2)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert not np.allclose(np.asarray(met["critic_loss"][0]), np.asarray(met["critic_loss"][1]))
-    if algo == "pem_happo":  # each agent's PEM clock counts its own gradient steps over the run
-        steps = cfg.ppo_epoch * cfg.num_minibatch * n_it
+    if algo in ("pem_happo", "pem_hatrpo"):  # each agent's PEM clock counts its own steps over the run
+        steps = n_it if algo == "pem_hatrpo" else cfg.ppo_epoch * cfg.num_minibatch * n_it
         np.testing.assert_array_equal(np.asarray(out["state"].pem.t), [[steps] * 3] * 2)
+    if algo == "pem_hatrpo":   # some trust-region steps were accepted, each inside the region
+        accepted = np.asarray(met["trpo_accepted"])
+        assert accepted.max() > 0 and np.all(np.asarray(met["trpo_kl"]) <= cfg.kl_threshold)
 
 
 @pytest.mark.parametrize("argv,needle", [
@@ -169,3 +173,19 @@ def test_chunk_plan(iters, every, ckpt, start, plan):
     assert cfg.num_iterations == iters
     assert chunk_plan(cfg, start) == plan
     assert sum(b * min(every, iters) + r for b, r in plan) == iters - start
+
+
+def test_a_sweep_point_equals_a_separate_run_with_that_value():
+    """PEM+HAPPO with pem.beta swept (traced) against separate runs with the value baked in."""
+    cfg = load_config("spread", "pem_happo", {**TINY, "seeds": 2, "sweep": {"pem.beta": [0.0, 0.9]}})
+    train = make_train(cfg)
+    keys = jnp.tile(jax.random.split(jax.random.PRNGKey(0), 2), (2, 1))   # both points: the same seeds
+    out = jax.jit(jax.vmap(train))(keys, jnp.arange(4), train.engine.hparams())
+    for p, point in enumerate(cfg.sweep_points()):
+        alone = jax.jit(jax.vmap(make_train(cfg.at_point(point))))(keys[:2])
+        for part in ("metrics", "eval"):
+            for k, v in alone[part].items():
+                np.testing.assert_allclose(np.asarray(out[part][k])[2 * p:2 * p + 2], np.asarray(v),
+                                           rtol=1e-5, atol=1e-5, err_msg=f"{point} {part}/{k}")
+    # the two points really differ (beta = 0 vs 0.9 changes the PEM term)
+    assert not np.allclose(np.asarray(out["metrics"]["pem_term"])[:2], np.asarray(out["metrics"]["pem_term"])[2:])

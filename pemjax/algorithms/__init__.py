@@ -15,7 +15,8 @@ from pemjax.algorithms.losses import critic_loss, haa2c_actor_objective, happo_a
 
 #: module name -> (class name, algorithm names it trains)
 FAMILIES: Dict[str, Tuple[str, Tuple[str, ...]]] = {
-    "onpolicy": ("OnPolicy", ("happo", "haa2c", "mappo", "pem_happo", "pem_haa2c", "pem_mappo")),
+    "onpolicy": ("OnPolicy", ("happo", "haa2c", "hatrpo", "mappo", "pem_happo", "pem_haa2c", "pem_hatrpo",
+                              "pem_mappo")),
 }
 
 #: every algorithm name, in the order the CLI lists them

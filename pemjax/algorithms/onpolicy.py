@@ -1,11 +1,12 @@
-"""The on-policy family: HAPPO, HAA2C, MAPPO and their PEM variants, behind the protocol of
-``pemjax.algorithms.base``.
+"""The on-policy family: HAPPO, HAA2C, HATRPO, MAPPO and their PEM variants, behind the protocol
+of ``pemjax.algorithms.base``.
 
 One iteration: rollout (a ``lax.scan`` over time, environments vmapped) -> GAE that bootstraps
 truncated episodes from their final state and stops at terminal ones -> advantages normalised
-once -> actor update (HAPPO/HAA2C: agents one after another in a fresh random order; MAPPO: one
-shared actor, all agents at once; PEM in the loop, ``pemjax.algorithms.actor``) -> critic update
-(``pemjax.algorithms.critic``).
+once -> actor update (HAPPO/HAA2C: agents one after another in a fresh random order, gradient
+steps, ``pemjax.algorithms.actor``; HATRPO: the same order, one trust-region step per agent,
+``pemjax.algorithms.trpo``; MAPPO: one shared actor, all agents at once; PEM in the loop) ->
+critic update (``pemjax.algorithms.critic``).
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ import optax
 from pemjax import valuenorm as VN
 from pemjax.algorithms.actor import ActorUpdate
 from pemjax.algorithms.critic import CriticUpdate
+from pemjax.algorithms.trpo import TrustRegionUpdate
 from pemjax.networks import Actor, Critic, Policy
 from pemjax.rollout import ActorSet, episode_stats, gae, rollout
 
@@ -60,7 +62,11 @@ class OnPolicy:
         self.critic = Critic(hidden=tuple(cfg.hidden), activation=cfg.activation, layer_norm=cfg.layer_norm)
         self.actor_tx = optimizer(cfg, cfg.actor_lr)
         self.critic_tx = optimizer(cfg, cfg.critic_lr)
-        self.actor_update = ActorUpdate.from_config(cfg, self.actors, self.actor_tx)
+        self.trust_region = cfg.algo_base == "hatrpo"
+        if self.trust_region:   # no optimizer: the actor state carries an empty opt_state
+            self.actor_update = TrustRegionUpdate.from_config(cfg, self.actors)
+        else:
+            self.actor_update = ActorUpdate.from_config(cfg, self.actors, self.actor_tx)
         self.critic_update = CriticUpdate.from_config(cfg, self.critic, self.critic_tx)
         self.steps_per_iteration = cfg.batch_size
 
@@ -69,7 +75,9 @@ class OnPolicy:
         k_actor, k_critic, k_env, key = jax.random.split(key, 4)
         actor_params = self.actors.init(k_actor)
         critic_params = self.critic.init(k_critic, jnp.zeros((env.global_state_dim,)))
-        if self.actors.shared:
+        if self.trust_region:
+            actor_opt = ()
+        elif self.actors.shared:
             actor_opt = self.actor_tx.init(actor_params)
         else:
             actor_opt = jax.vmap(self.actor_tx.init)(actor_params)

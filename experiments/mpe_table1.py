@@ -1,0 +1,194 @@
+"""The paper's Table 1 measured: every registered algorithm on MPE spread and reference.
+
+Continuous actions, HARL's MPE settings (``pemjax/configs/mpe.toml``), ``--seeds`` seeds trained at
+once per (env, algo) cell, on PettingZoo 1.22's v2 tasks by default (what the paper ran; ``--mpe-version
+v3`` for mpe2's). After every cell the JSON, the table and the figure are rewritten, so a study cut
+short keeps its finished cells and ``--resume`` continues it.
+
+Per cell, over seeds: **Final** = the mean of each seed's last deterministic evaluation (32 fresh
+episodes, team return = sum over agents and steps), **Mean** = the mean of each seed's whole
+evaluation curve (every ``eval_every`` iterations), **Std** = the standard deviation across seeds of
+the seeds' Final values (ddof 1; the paper does not say what its Std is a deviation of); then the
+Final's IQM with a stratified-bootstrap 95% CI, its mean with a Student-t 95% CI, the wall time,
+and the paper's Final / Mean / Std beside ours. Then, for every algorithm X that has a PEM variant
+here, the probability that PEM+X's Final beats X's (Mann-Whitney over seed pairs) with its
+bootstrap 95% CI, per env and over both envs (stratified). The figure: eval curves, mean ± 95% CI
+bands, one panel per env (the paper's Fig. 1).
+
+    python experiments/mpe_table1.py [--steps 2e6] [--seeds 8] [--envs spread,reference]
+        [--algos ...every registered algorithm...] [--mpe-version v2|v3] [--resume]
+        [--out experiments/results] [--runs runs/mpe_table1] [--no-progress]
+
+Writes ``mpe_table1_<version>.json`` / ``.png`` into ``--out``.
+"""
+from __future__ import annotations
+
+import os
+import platform
+import sys
+from pathlib import Path
+from typing import Any, Dict, List, Sequence
+
+import numpy as np
+
+import _study  # the sibling module: this script's directory is first on sys.path
+
+if __name__ == "__main__":
+    _study.single_threaded_eigen()
+
+from pemjax.algorithms import ALGOS  # noqa: E402
+from pemjax.atomic import write_json  # noqa: E402
+from pemjax.cliutil import OneLineParser, failer  # noqa: E402
+from pemjax.config import load_config  # noqa: E402
+from pemjax.stats import iqm_ci, mean_ci95, probability_of_improvement_ci  # noqa: E402
+
+ENVS = ("spread", "reference")
+#: the paper's Table 1 (Final, Mean, Std) on PettingZoo 1.22's simple_spread_v2 / simple_reference_v2,
+#: read from its text (two cells are garbled there: HATRPO's reference Mean is read as -23.89 and
+#: MATD3's as -13.39, whose minus sign is missing in the text)
+PAPER = {
+    "spread": {"mappo": (-76.95, -83.96, 7.95), "happo": (-61.64, -71.73, 10.85),
+               "pem_happo": (-59.78, -72.42, 9.69), "haa2c": (-106.21, -104.72, 4.99),
+               "pem_haa2c": (-102.58, -104.56, 5.09), "hatrpo": (-70.69, -74.61, 8.72),
+               "matd3": (-61.08, -73.12, 4.20), "hatd3": (-63.72, -74.27, 3.88)},
+    "reference": {"mappo": (-8.88, -17.34, 9.30), "happo": (-9.37, -20.24, 10.04),
+                  "pem_happo": (-9.17, -20.88, 10.21), "haa2c": (-34.23, -38.58, 4.16),
+                  "pem_haa2c": (-30.61, -37.70, 3.32), "hatrpo": (-11.11, -23.89, 9.95),
+                  "matd3": (-9.54, -13.39, 3.42), "hatd3": (-9.21, -13.07, 3.31)},
+}
+DEFAULT_STEPS = "2e6"
+fail = failer("mpe_table1")
+
+
+def parse_args(argv=None):
+    p = OneLineParser(prog="mpe_table1", description=__doc__.splitlines()[0])
+    _study.add_common_arguments(p, "mpe_table1", DEFAULT_STEPS, ENVS, ENVS, ALGOS, default_seeds=8)
+    p.add_argument("--mpe-version", choices=("v2", "v3"), default="v2",
+                   help="v2 (PettingZoo 1.22, the paper's tasks, default) or v3 (mpe2, this project's default env)")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the cells already in --out's mpe_table1_<version>.json (same --steps, --seeds and "
+                        "--mpe-version) and run only the others")
+    a = p.parse_args(argv)
+    _study.check_common_arguments(a, fail, ENVS, example="2e6")
+    _study.make_configs(a, lambda e, al, st, se: config_for(e, al, st, se, a.mpe_version), fail)
+    return a
+
+
+def config_for(env: str, algo: str, steps: int, seeds: int, version: str = "v2"):
+    # HARL's MPE settings are the env files' defaults; only the budget, seeds and version are set here
+    return load_config(env, algo, {"total_steps": steps, "seeds": seeds,
+                                   "env_kwargs": {"continuous": True, "version": version}})
+
+
+def cell_stats(row: Dict[str, Any]) -> Dict[str, Any]:
+    """Final / Mean / Std and the robust statistics of one cell's per-seed finals and curves."""
+    curve = np.asarray(row["curve_eval_return"], np.float64)          # [seeds, evals]
+    finals = curve[:, -1]
+    iqm, (lo, hi) = iqm_ci(finals)
+    mean, ci = mean_ci95(finals)
+    return {"final": float(mean), "final_ci95": float(ci), "mean": float(curve.mean()),
+            "std": float(np.std(finals, ddof=1)) if len(finals) > 1 else 0.0,
+            "iqm": iqm, "iqm_ci95": [lo, hi]}
+
+
+def fmt_paper(env: str, algo: str) -> str:
+    ref = PAPER.get(env, {}).get(algo)
+    return "—" if ref is None else f"{ref[0]:.2f} / {ref[1]:.2f} / {ref[2]:.2f}"
+
+
+def results_table(rows: Sequence[Dict[str, Any]], version: str) -> str:
+    paper = "paper's Final / Mean / Std" + ("" if version == "v2" else " (v2: another scale)")
+    lines = [f"| env | algo | seeds | Final | Mean | Std | IQM of Final (95% CI) | Final mean ± 95% CI | wall s | {paper} |",
+             "|---|---|---:|---:|---:|---:|---|---|---:|---|"]
+    for r in rows:
+        s = r["stats"]
+        lines.append(f"| {r['env']} | {_study.label(r['algo'])} | {r['seeds']} | {s['final']:.2f} | {s['mean']:.2f} | "
+                     f"{s['std']:.2f} | {s['iqm']:.2f} [{s['iqm_ci95'][0]:.2f}, {s['iqm_ci95'][1]:.2f}] | "
+                     f"{s['final']:.2f} ± {s['final_ci95']:.2f} | {r['wall_s']:.0f} | {fmt_paper(r['env'], r['algo'])} |")
+    return "\n".join(lines)
+
+
+def pem_comparisons(rows: Sequence[Dict[str, Any]]) -> List[Dict[str, Any]]:
+    """P(PEM+X's Final > X's) with its bootstrap CI, per env and stratified over the envs both have."""
+    finals = {(r["env"], r["algo"]): np.asarray(r["curve_eval_return"], np.float64)[:, -1] for r in rows}
+    algos = {a for _, a in finals}
+    out = []
+    for base in sorted(a for a in algos if not a.startswith("pem_") and "pem_" + a in algos):
+        envs = [e for e in ENVS if (e, base) in finals and (e, "pem_" + base) in finals]
+        for scope in envs + (["both"] if len(envs) > 1 else []):
+            use = envs if scope == "both" else [scope]
+            n = min(min(len(finals[(e, base)]), len(finals[(e, "pem_" + base)])) for e in use)
+            x = np.stack([finals[(e, "pem_" + base)][:n] for e in use], axis=1)
+            y = np.stack([finals[(e, base)][:n] for e in use], axis=1)
+            p, (lo, hi) = probability_of_improvement_ci(x, y)
+            out.append({"pem": "pem_" + base, "base": base, "env": scope, "p": p, "ci95": [lo, hi], "seeds": n})
+    return out
+
+
+def comparisons_table(comps: Sequence[Dict[str, Any]]) -> str:
+    lines = ["| comparison | env | P(PEM variant's Final > base's) | 95% CI | seeds each |", "|---|---|---:|---|---:|"]
+    for c in comps:
+        lines.append(f"| {_study.label(c['pem'])} vs {_study.label(c['base'])} | {c['env']} | {c['p']:.2f} | "
+                     f"[{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}] | {c['seeds']} |")
+    return "\n".join(lines)
+
+
+def plot_curves(rows: Sequence[Dict[str, Any]], version: str, path: Path) -> None:
+    def decorate(ax, env):
+        ax.set_title(f"{env} {version} (continuous), mean ± 95% CI over seeds")
+        ax.set_ylabel("eval team return")
+        ax.legend(loc="lower right", fontsize=7)
+
+    _study.plot_panels(rows, "eval_return", decorate, path)
+
+
+def result_json(a, rows, complete: bool) -> Dict[str, Any]:
+    return {"complete": complete, "mpe_version": a.mpe_version,
+            "args": {"steps": a.steps, "seeds": a.seeds, "envs": a.envs, "algos": a.algos,
+                     "mpe_version": a.mpe_version},
+            "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count()},
+            "xla_flags": os.environ.get("XLA_FLAGS", ""), "paper": PAPER,
+            "config_note": "continuous actions, HARL's MPE settings (pemjax/configs/mpe.toml); Std = std over "
+                           "seeds of the Final (ddof 1)",
+            "runs": rows, "pem_comparisons": pem_comparisons(rows)}
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    out_dir, runs_root = Path(a.out), Path(a.runs)
+    name = f"mpe_table1_{a.mpe_version}"
+    json_path, png_path = out_dir / f"{name}.json", out_dir / f"{name}.png"
+    rows = _study.previous_rows(json_path, a, fail, keys=("steps", "seeds", "mpe_version")) if a.resume else []
+    done = {(r["env"], r["algo"]) for r in rows}
+    for (env, algo), cfg in a.configs.items():
+        if (env, algo) in done:
+            print(f"== {env} / {_study.label(algo)}: kept from {json_path}", flush=True)
+            continue
+        print(f"== {env} {a.mpe_version} / {_study.label(algo)}: {cfg.seeds} seeds x "
+              f"{cfg.num_iterations * cfg.batch_size:,} steps", flush=True)
+        r = _study.train_row(cfg, runs_root, not a.no_progress, "eval_return")
+        r["stats"] = cell_stats(r)
+        rows.append(r)
+        s = r["stats"]
+        print(f"   Final {s['final']:.2f} ± {s['final_ci95']:.2f}, Mean {s['mean']:.2f}, Std {s['std']:.2f}, "
+              f"IQM {s['iqm']:.2f}; paper {fmt_paper(env, algo)}; wall {r['wall_s']:.0f} s", flush=True)
+        complete = all(k in {(x["env"], x["algo"]) for x in rows} for k in a.configs)
+        write_json(json_path, result_json(a, rows, complete))   # after every cell: --resume continues
+        plot_curves(rows, a.mpe_version, png_path)
+    order = list(a.configs)
+    rows = sorted((r for r in rows if (r["env"], r["algo"]) in a.configs),
+                  key=lambda r: order.index((r["env"], r["algo"])))
+    result = result_json(a, rows, True)
+    print()
+    print(results_table(rows, a.mpe_version))
+    if result["pem_comparisons"]:
+        print()
+        print(comparisons_table(result["pem_comparisons"]))
+    write_json(json_path, result)
+    plot_curves(rows, a.mpe_version, png_path)
+    print(f"wrote {json_path} and {png_path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
