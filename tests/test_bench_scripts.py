@@ -39,6 +39,11 @@ def _load(rel: str):
     ("experiments/mpe_table1.py", ["--algos", "happo,ppo"], "unknown 'ppo'"),
     ("experiments/mpe_table1.py", ["--mpe-version", "v1"], "invalid choice"),
     ("experiments/mpe_table1.py", ["--seeds", "0"], "positive"),
+    ("experiments/pem_ablation.py", ["--modes", "off,loud"], "unknown 'loud'"),
+    ("experiments/pem_ablation.py", ["--betas", "0,1.0"], "[0, 1)"),
+    ("experiments/pem_ablation.py", ["--betas", "x"], "comma-separated numbers"),
+    ("experiments/entropy_noise.py", ["--ablation", "/nonexistent.json"], "does not exist"),
+    ("experiments/entropy_noise.py", ["--runs", "/nonexistent"], "no metrics.jsonl"),
     ("experiments/mamujoco_study.py", ["--envs", "ant_4x2,spread"], "unknown 'spread'"),
     ("experiments/mamujoco_study.py", ["--algos", "happo,sac"], "unknown 'sac'"),
     ("experiments/mamujoco_study.py", ["--steps", "lots"], "not a number"),
@@ -55,7 +60,8 @@ def _load(rel: str):
 def test_bad_arguments_are_one_line_errors(script, argv, needle, capsys):
     mod = _load(script)
     with pytest.raises(SystemExit) as exc:
-        (mod.main if script.startswith("benchmarks/") and "train" not in script else mod.parse_args)(argv)
+        uses_main = (script.startswith("benchmarks/") and "train" not in script) or "entropy_noise" in script
+        (mod.main if uses_main else mod.parse_args)(argv)
     assert exc.value.code == 2
     err = capsys.readouterr().err
     lines = err.strip().splitlines()
@@ -169,6 +175,43 @@ def test_mpe_table1_tiny_run_resume_and_pem_comparison(tmp_path, monkeypatch, ca
     with pytest.raises(SystemExit):
         t1.main([a if a != "32" else "64" for a in argv] + ["--resume"])
     assert "was made with --steps 32 --seeds 3 --mpe-version v2" in capsys.readouterr().err
+
+
+def test_pem_ablation_and_entropy_noise_tiny_runs(tmp_path, monkeypatch, capsys):
+    ab = _load("experiments/pem_ablation.py")
+    real = ab.mode_config
+
+    def tiny(*args):
+        return dataclasses.replace(real(*args), num_envs=2, rollout_len=8, hidden=(8,), eval_episodes=2, eval_every=1)
+
+    monkeypatch.setattr(ab, "mode_config", tiny)
+    res_dir = tmp_path / "res"
+    assert ab.main(["--steps", "96", "--seeds", "2", "--modes", "off,pnm", "--betas", "0,0.9", "--out", str(res_dir),
+                    "--runs", str(tmp_path / "runs"), "--no-progress"]) == 0
+    res = json.loads((res_dir / "pem_ablation.json").read_text())
+    off = [p for p in res["points"] if p["mode"] == "off"]
+    assert [p["entropy_coef"] for p in off] == [0.01, 0.05, 0.1717, 0.4757]   # plain and the matched gains
+    pnm = [p for p in res["points"] if p["mode"] == "pnm"]
+    assert [p["beta"] for p in pnm] == [0.0, 0.9] and all(len(p["finals"]) == 2 for p in pnm)
+    (c0, c9) = res["comparisons"]
+    assert c9["control_entropy_coef"] == 0.1717 and c9["control_matches_beta"] and not c0["control_matches_beta"]
+    assert 0 <= c9["p_vs_happo"] <= 1
+    assert ab.effective_gain("gradient", 0.9) == pytest.approx(0.4757, abs=1e-4)
+    assert "| pnm | beta=0.9 |" in capsys.readouterr().out
+    en = _load("experiments/entropy_noise.py")
+    assert en.main(["--ablation", str(res_dir / "pem_ablation.json"), "--skip", "0", "--out", str(res_dir)]) == 0
+    rows = json.loads((res_dir / "entropy_noise.json").read_text())["rows"]
+    assert len(rows) == 4 + 2 and all(r["var_mean"] > 0 for r in rows)
+    assert "p_lower_var_than_happo" in rows[-1] and (res_dir / "entropy_noise.png").stat().st_size > 0
+
+
+def test_entropy_increment_statistics_of_known_signals():
+    en = _load("experiments/entropy_noise.py")
+    t = np.arange(201.0)
+    slow = en.increments_stats(np.stack([0.01 * t, 0.02 * t], 1), 0)      # constant increments: no variance
+    assert slow["var"] == pytest.approx(0.0, abs=1e-20)
+    alt = en.increments_stats(((-1.0) ** t)[:, None], 0)                  # H alternates: dH = +-2 at Nyquist
+    assert alt["var"] == pytest.approx(4.0) and alt["fast_share"] == pytest.approx(1.0)
 
 
 def test_learning_check_on_v2_trains_v2_against_the_papers_figures():

@@ -1,0 +1,171 @@
+"""Does PEM denoise the entropy signal in training? The per-iteration, per-agent policy entropies
+the runs logged, read back: the increments dH between iterations, their variance and their power
+spectrum, per PEM reading and beta, against plain HAPPO.
+
+Input: the run directories of ``experiments/pem_ablation.py`` (through its JSON) or any run
+directories given with ``--runs`` (e.g. a HAPPO and a PEM+HAPPO run of ``mpe_table1.py``). For
+every run (a seed, or a seed of a sweep point), every agent: ``dH[t] = H[t+1] - H[t]`` over the
+logged iterations (``entropy_per_agent``: the agent's entropy averaged over its gradient steps of
+that iteration, so this is the iteration-level signal, not the step-to-step one PEM's filter acts
+on), its variance, and its periodogram (mean removed, |rfft|^2 / length), averaged over agents;
+then, over seeds, the mean ± 95% CI of the variance, the share of the increments' power above a
+quarter cycle per iteration (the fast half of the band), and the probability (bootstrap CI) that
+the point's variance is *lower* than plain HAPPO's. Compare with the filter responses of
+docs/PEM.md: only the gradient reading filters anything, and it amplifies fast components.
+
+    python experiments/entropy_noise.py [--ablation experiments/results/pem_ablation.json]
+        [--runs RUN_DIR ...] [--skip 10] [--out experiments/results]
+
+Writes ``entropy_noise.json`` / ``.png``.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Tuple
+
+import numpy as np
+
+import _study  # the sibling module: this script's directory is first on sys.path
+from pemjax.atomic import save_figure, write_json
+from pemjax.cliutil import OneLineParser, failer
+from pemjax.config import config_from_dict
+from pemjax.stats import mean_ci95, probability_of_improvement_ci
+
+fail = failer("entropy_noise")
+
+
+def read_entropies(run_dir: Path) -> Tuple[Dict[str, Any], Dict[Tuple[int, int], np.ndarray]]:
+    """A run directory's config and ``{(point, seed): entropies [iters, agents]}``."""
+    cfg = json.loads((run_dir / "config.json").read_text())
+    series: Dict[Tuple[int, int], List[Tuple[int, List[float]]]] = {}
+    for line in (run_dir / "metrics.jsonl").read_text().splitlines():
+        row = json.loads(line)
+        if "entropy_per_agent" not in row:
+            fail(f"{run_dir / 'metrics.jsonl'} has no entropy_per_agent; is it a pemjax run directory?")
+        series.setdefault((int(row.get("point", 0)), int(row["seed"])), []).append(
+            (int(row["iteration"]), row["entropy_per_agent"]))
+    return cfg, {k: np.asarray([h for _, h in sorted(v)], np.float64) for k, v in series.items()}
+
+
+def increments_stats(h: np.ndarray, skip: int) -> Dict[str, Any]:
+    """``h [iters, agents]`` -> variance of dH, its periodogram and fast-band power share (agent means)."""
+    dh = np.diff(h[skip:], axis=0)                          # [T, agents]
+    if dh.shape[0] < 4:
+        fail(f"only {dh.shape[0]} entropy increments after --skip {skip}; train longer or lower --skip")
+    dh = dh - dh.mean(axis=0)
+    power = np.abs(np.fft.rfft(dh, axis=0)) ** 2 / dh.shape[0]   # [F, agents]
+    freq = np.fft.rfftfreq(dh.shape[0])                     # cycles per iteration, 0..0.5
+    total = power[1:].sum(axis=0)
+    fast = power[freq > 0.25].sum(axis=0)
+    return {"var": float(dh.var(axis=0).mean()), "fast_share": float(np.mean(fast / np.maximum(total, 1e-30))),
+            "freq": freq, "power": power.mean(axis=1)}
+
+
+def label_of(cfg: Dict[str, Any], point: Dict[str, float]) -> Tuple[str, Optional[float], str]:
+    """(mode, beta, display label) of a run's point."""
+    pem = {**cfg["pem"], **{k.removeprefix("pem."): v for k, v in point.items() if k.startswith("pem.")}}
+    coef = point.get("entropy_coef", cfg["entropy_coef"])
+    if pem["mode"] == "off":
+        return "off", None, f"HAPPO (entropy_coef {coef:g})"
+    mode = "gradient" if pem["mode"] == "gradient" else pem["roles"]
+    return mode, float(pem["beta"]), f"{mode}, beta={pem['beta']:g}"
+
+
+def analyse(run_dirs: List[Path], skip: int) -> List[Dict[str, Any]]:
+    groups = []
+    for run_dir in run_dirs:
+        cfg, series = read_entropies(run_dir)
+        for p, point in enumerate(config_from_dict(cfg).sweep_points()):
+            stats = [increments_stats(series[(p, s)], skip) for s in range(cfg["seeds"]) if (p, s) in series]
+            mode, beta, label = label_of(cfg, point)
+            groups.append({"run_dir": str(run_dir), "algo": cfg["algo"], "mode": mode, "beta": beta, "label": label,
+                           "entropy_coef": point.get("entropy_coef", cfg["entropy_coef"]),
+                           "var": [st["var"] for st in stats], "fast_share": [st["fast_share"] for st in stats],
+                           "freq": stats[0]["freq"].tolist(),
+                           "power": np.mean([st["power"] for st in stats], axis=0).tolist()})
+    return groups
+
+
+def summarise(groups: List[Dict[str, Any]]) -> List[Dict[str, Any]]:
+    base = next((g for g in groups if g["mode"] == "off" and abs(g["entropy_coef"] - 0.01) < 1e-9), None)
+    rows = []
+    for g in groups:
+        var_m, var_ci = mean_ci95(g["var"])
+        fs_m, fs_ci = mean_ci95(g["fast_share"])
+        row = {"label": g["label"], "mode": g["mode"], "beta": g["beta"], "seeds": len(g["var"]),
+               "var_mean": float(var_m), "var_ci95": float(var_ci), "fast_share_mean": float(fs_m),
+               "fast_share_ci95": float(fs_ci)}
+        if base is not None and g is not base:
+            # P(this point's variance < HAPPO's) = P(-var > -var_happo)
+            p, (lo, hi) = probability_of_improvement_ci(-np.asarray(g["var"]), -np.asarray(base["var"]))
+            row.update(p_lower_var_than_happo=p, p_lower_var_than_happo_ci95=[lo, hi])
+        rows.append(row)
+    return rows
+
+
+def table(rows) -> str:
+    lines = ["| run | seeds | var(dH) (mean ± 95% CI) | fast-band power share | P(var lower than HAPPO's) [CI] |",
+             "|---|---:|---|---|---|"]
+    for r in rows:
+        p = (f"{r['p_lower_var_than_happo']:.2f} [{r['p_lower_var_than_happo_ci95'][0]:.2f}, "
+             f"{r['p_lower_var_than_happo_ci95'][1]:.2f}]" if "p_lower_var_than_happo" in r else "—")
+        lines.append(f"| {r['label']} | {r['seeds']} | {r['var_mean']:.3g} ± {r['var_ci95']:.2g} | "
+                     f"{r['fast_share_mean']:.3f} ± {r['fast_share_ci95']:.3f} | {p} |")
+    return "\n".join(lines)
+
+
+def plot(groups, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4), dpi=110)
+    for g in groups:
+        if g["mode"] != "off" and g["beta"] != 0.9:
+            continue   # the paper's beta, and the HAPPO runs
+        f, pw = np.asarray(g["freq"])[1:], np.asarray(g["power"])[1:]
+        ax.semilogy(f, pw, lw=1.2, ls="--" if g["mode"] == "off" else "-", label=g["label"])
+    ax.set_xlabel("frequency (cycles per iteration)")
+    ax.set_ylabel("power of the entropy increments dH")
+    ax.set_title("entropy increments in training: periodogram, mean over agents and seeds")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def main(argv=None) -> int:
+    p = OneLineParser(prog="entropy_noise", description=__doc__.splitlines()[0])
+    p.add_argument("--ablation", default=str(_study.ROOT / "experiments" / "results" / "pem_ablation.json"),
+                   help="pem_ablation.py's JSON, whose run directories are read (default experiments/results/...)")
+    p.add_argument("--runs", nargs="*", default=None, metavar="RUN_DIR", help="run directories to read instead")
+    p.add_argument("--skip", type=int, default=10, help="first iterations left out (the warm-up; default 10)")
+    p.add_argument("--out", default=str(_study.ROOT / "experiments" / "results"), help="results directory")
+    a = p.parse_args(argv)
+    if a.skip < 0:
+        fail(f"--skip {a.skip} must be >= 0")
+    if a.runs:
+        run_dirs = [Path(r) for r in a.runs]
+    else:
+        path = Path(a.ablation)
+        if not path.is_file():
+            fail(f"{path} does not exist; run experiments/pem_ablation.py first or give --runs RUN_DIR ...")
+        run_dirs = [Path(r["run_dir"]) for r in json.loads(path.read_text())["runs"]]
+    missing = [d for d in run_dirs if not (d / "metrics.jsonl").is_file()]
+    if missing:
+        fail(f"{missing[0]} has no metrics.jsonl; pass pemjax run directories")
+    groups = analyse(run_dirs, a.skip)
+    rows = summarise(groups)
+    print(table(rows))
+    out = Path(a.out)
+    write_json(out / "entropy_noise.json", {"args": {"runs": [str(d) for d in run_dirs], "skip": a.skip},
+                                            "rows": rows, "spectra": groups})
+    plot(groups, out / "entropy_noise.png")
+    print(f"wrote {out / 'entropy_noise.json'} and {out / 'entropy_noise.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
