@@ -17,7 +17,9 @@ from pettingzoo.utils.env import ParallelEnv
 
 from envs.core import MultiAgentEnv
 
-RENDER_MODES = ("rgb_array",)
+RENDER_MODES = ("rgb_array", "human")
+#: pyplot backends that cannot open a window
+_NON_INTERACTIVE = ("agg", "cairo", "pdf", "pgf", "ps", "svg", "template")
 
 
 def _contains_autoreset(env: MultiAgentEnv) -> bool:
@@ -47,6 +49,15 @@ class PemjaxParallelEnv(ParallelEnv):
 
         self.env = env
         self.render_mode = render_mode
+        self._window = None   # human mode: (figure, image) of the window, opened on the first render()
+        if render_mode == "human":
+            import matplotlib
+            backend = matplotlib.get_backend().lower()
+            if backend in _NON_INTERACTIVE:
+                gymnasium.logger.warn(
+                    f"render_mode='human': matplotlib's backend {backend!r} cannot open a window (no display?); "
+                    f"frames are drawn but not shown. Use render_mode='rgb_array', or an interactive backend "
+                    f"(MPLBACKEND=TkAgg) on a machine with a display")
         self.metadata = {"name": f"pemjax_{env.name}", "render_modes": list(RENDER_MODES),
                          "is_parallelizable": True}
         self.possible_agents = list(names)
@@ -158,24 +169,49 @@ class PemjaxParallelEnv(ParallelEnv):
         return np.asarray(self._global_state_fn(self._state), np.float32)
 
     def render(self) -> Optional[np.ndarray]:
+        """``rgb_array``: the frame ``[H, W, 3]`` uint8; ``human``: the frame shown in a matplotlib
+        window (updated in place), returns None."""
         if self.render_mode is None:
-            gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
+            gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
             return None
         if self._state is None:
             raise RuntimeError(f"{self.env.name}: render() called before reset()")
         from envs.render import render_frame
-        return render_frame(self.env, self._state)
+        frame = render_frame(self.env, self._state)
+        if self.render_mode == "rgb_array":
+            return frame
+        import matplotlib.pyplot as plt
+        if self._window is None:
+            fig, ax = plt.subplots(num=f"pemjax {self.env.name}")
+            ax.set_axis_off()
+            self._window = (fig, ax.imshow(frame))
+        else:
+            self._window[1].set_data(frame)
+        fig = self._window[0]
+        fig.canvas.draw_idle()
+        if matplotlib_interactive():
+            plt.pause(0.001)
+        return None
 
     def close(self) -> None:
-        # render() opens and closes its own figure; nothing is held between calls.
+        if self._window is not None:
+            import matplotlib.pyplot as plt
+            plt.close(self._window[0])
+            self._window = None
         self._state = None
         self.agents = []
+
+
+def matplotlib_interactive() -> bool:
+    import matplotlib
+    return matplotlib.get_backend().lower() not in _NON_INTERACTIVE
 
 
 def to_pettingzoo(env: MultiAgentEnv, seed: Optional[int] = None,
                   render_mode: Optional[str] = None) -> PemjaxParallelEnv:
     """Wrap ``env`` as a PettingZoo ``ParallelEnv``; ``seed`` seeds the key chain used until
-    ``reset(seed=...)`` reseeds it; ``render_mode`` may be ``"rgb_array"``."""
+    ``reset(seed=...)`` reseeds it; ``render_mode`` may be ``"rgb_array"`` (frames returned) or
+    ``"human"`` (a matplotlib window; where no window can open, a warning says so)."""
     return PemjaxParallelEnv(env, seed=seed, render_mode=render_mode)
 
 

@@ -1,4 +1,4 @@
-"""Render episodes to GIF / PNG with matplotlib (Agg, no display needed).
+"""Render episodes to GIF / PNG with matplotlib (off-screen Agg canvases, no display needed).
 
 Drawing is pluggable per environment: if the (unwrapped) env has a ``draw(ax, state)`` method it
 draws one frame on a matplotlib axis; otherwise :func:`draw_particles` draws every row of
@@ -18,15 +18,15 @@ from typing import Any, Callable, List, Optional, Sequence, Union
 
 import jax
 import jax.numpy as jnp
-import matplotlib
+import matplotlib.patches
+import numpy as np
+# frames are drawn on Agg canvases of their own, not through pyplot, so importing this module
+# leaves the user's pyplot backend alone (PettingZoo's render_mode="human" uses it for its window)
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")  # must precede pyplot: renders off-screen on headless machines
-import matplotlib.patches  # noqa: E402
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from envs.core import MultiAgentEnv  # noqa: E402
-from envs.mpe.scripted import spread_greedy_policy  # noqa: E402,F401 (re-exported)
+from envs.core import MultiAgentEnv
+from envs.mpe.scripted import spread_greedy_policy  # noqa: F401 (re-exported)
 
 AGENT_COLOR = (0.35, 0.35, 0.85)  # mpe2 simple_spread agents
 LANDMARK_COLOR = (0.25, 0.25, 0.25)  # mpe2 simple_spread landmarks
@@ -94,28 +94,27 @@ def _render_frames(env: MultiAgentEnv, states: Sequence[Any], draw: Optional[Dra
     draw_fn = _frame_drawer(env, draw)
     lim = _extent(states)
     dpi = 100
-    fig, ax = plt.subplots(figsize=(size_px / dpi, size_px / dpi), dpi=dpi)
-    try:
-        frames = []
-        for t, state in enumerate(states):
-            ax.clear()
-            ax.set_facecolor("white")
-            draw_fn(ax, state)
-            if lim is not None:
-                ax.set_xlim(-lim, lim)
-                ax.set_ylim(-lim, lim)
-            ax.set_aspect("equal")
-            ax.set_xticks([])
-            ax.set_yticks([])
-            step = int(np.asarray(getattr(state, "step", t)))
-            label = f"step {step}/{env.max_steps}" if hasattr(env, "max_steps") else f"step {step}"
-            ax.text(0.02, 0.98, label, transform=ax.transAxes, ha="left", va="top", fontsize=9, zorder=5)
-            ax.set_title(title or env.name, fontsize=10)
-            fig.tight_layout(pad=0.3)
-            frames.append(_to_rgb(fig))
-        return frames
-    finally:
-        plt.close(fig)
+    fig = Figure(figsize=(size_px / dpi, size_px / dpi), dpi=dpi)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    frames = []
+    for t, state in enumerate(states):
+        ax.clear()
+        ax.set_facecolor("white")
+        draw_fn(ax, state)
+        if lim is not None:
+            ax.set_xlim(-lim, lim)
+            ax.set_ylim(-lim, lim)
+        ax.set_aspect("equal")
+        ax.set_xticks([])
+        ax.set_yticks([])
+        step = int(np.asarray(getattr(state, "step", t)))
+        label = f"step {step}/{env.max_steps}" if hasattr(env, "max_steps") else f"step {step}"
+        ax.text(0.02, 0.98, label, transform=ax.transAxes, ha="left", va="top", fontsize=9, zorder=5)
+        ax.set_title(title or env.name, fontsize=10)
+        fig.tight_layout(pad=0.3)
+        frames.append(_to_rgb(fig))
+    return frames
 
 
 def render_frame(env: MultiAgentEnv, state: Any, draw: Optional[DrawFn] = None, size_px: int = 400) -> np.ndarray:

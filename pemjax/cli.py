@@ -48,12 +48,25 @@ def build_parser() -> argparse.ArgumentParser:
                    help="train every value of a float hyperparameter (pem.beta, entropy_coef, actor_lr, ...; "
                         "repeatable: the grid is the product) x every seed in one compiled call")
     t.add_argument("--out", default="runs", help="root directory of run outputs (default runs/)")
+    t.add_argument("--log", dest="loggers", action="append", default=[], metavar="tensorboard|wandb",
+                   help="also log to TensorBoard (RUN_DIR/tensorboard/, one run per seed) or Weights & Biases "
+                        "(mean/min/max over seeds); repeatable; needs the [tensorboard] / [wandb] extra")
+    t.add_argument("--wandb-project", default="pemjax", help="W&B project (default pemjax)")
+    t.add_argument("--wandb-entity", default=None, help="W&B entity (default: your default entity)")
+    t.add_argument("--wandb-name", default=None, help="W&B run name (default: the run directory's name)")
+    t.add_argument("--wandb-mode", choices=("offline", "online"), default="offline",
+                   help="offline (default: files under RUN_DIR/wandb, `wandb sync` them later) or online")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.add_argument("--no-plot", action="store_true", help="skip curve.png")
     t.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     t.add_argument("--resume", default=None, metavar="RUN_DIR",
                    help="continue a killed run from its newest checkpoint (its config.json is used; any "
                         "other option given must agree with it)")
+    c = sub.add_parser("compare", help="compare run directories: final and mean evaluation with CIs, IQM, "
+                                        "probability of improvement, curves")
+    c.add_argument("run_dirs", nargs="+", help="runs/<time>_<env>_<algo>/ directories (the first is the baseline)")
+    c.add_argument("--metric", default="eval_return", help="evaluation metric (default eval_return)")
+    c.add_argument("--out", default=None, help="also draw the curves to this .png")
     r = sub.add_parser("render", help="render an episode of a trained policy (a run directory) to GIF/PNG")
     r.add_argument("run_dir", help="a runs/<time>_<env>_<algo>/ directory written by `train`")
     r.add_argument("--seed-index", type=int, default=0, help="which of the run's seeds (default 0)")
@@ -152,7 +165,19 @@ def _train(args, **run_kwargs) -> int:
     if args.print_config:
         print(cfg.to_json())
         return 0
+    from pemjax import loggers as L
     from pemjax.runner import NonFiniteError, run_training
+    for name in args.loggers:   # a missing extra is a one-line error before anything is built
+        L.check_available(name)
+    makers = []
+    if "tensorboard" in args.loggers:
+        makers.append(L.TensorBoardLogger)
+    if "wandb" in args.loggers:
+        makers.append(lambda run_dir, cfg, start: L.WandbLogger(run_dir, cfg, project=args.wandb_project,
+                                                                entity=args.wandb_entity, name=args.wandb_name,
+                                                                mode=args.wandb_mode))
+    if makers:
+        run_kwargs = {**run_kwargs, "loggers": [*run_kwargs.get("loggers", ()), *makers]}
     try:
         res = run_training(cfg, out_root=Path(args.out), progress=not args.no_progress, plot=not args.no_plot,
                            resume=Path(args.resume) if args.resume else None, **run_kwargs)
@@ -190,6 +215,12 @@ def main(argv=None, **run_kwargs) -> int:
             return _train(args, **run_kwargs)
         if args.command == "render":
             return _render(args)
+        if args.command == "compare":
+            from pemjax.compare import compare
+            print(compare([Path(d) for d in args.run_dirs], args.metric, Path(args.out) if args.out else None))
+            if args.out:
+                print(f"wrote {args.out}")
+            return 0
     except (ConfigError, CheckpointError) as e:
         print(f"pemjax: error: {e}", file=sys.stderr)
         return 2

@@ -16,12 +16,13 @@ from pemjax.config import Config
 
 
 class Progress:
-    """tqdm bar over iterations; an iteration counts once every run (seed x sweep point) has
-    reported it. Shows env steps/s (all runs), the mean training return of the iteration and the
-    last evaluation."""
+    """Progress of a run; an iteration counts once every run (seed x sweep point) has reported it.
+    Shows env steps/s (all runs), the mean training return of the iteration and the last evaluation.
 
-    def __init__(self, cfg: Config, steps_per_iteration: int, initial: int = 0):
-        from tqdm.auto import tqdm
+    On a terminal (``stderr`` is a tty) a tqdm bar; otherwise (a log file, CI) one line at every
+    tenth of the run, so that a log holds about ten lines instead of a redraw per iteration."""
+
+    def __init__(self, cfg: Config, steps_per_iteration: int, initial: int = 0, interactive: Optional[bool] = None):
         self.cfg, self.steps_per_iteration = cfg, steps_per_iteration
         self.counts: Dict[int, int] = {}
         self.returns: Dict[int, list] = {}
@@ -29,8 +30,14 @@ class Progress:
         self.start = time.perf_counter()
         self.initial = initial
         self.last_eval: Optional[float] = None
-        self.bar = tqdm(total=cfg.num_iterations, initial=initial, unit="it", dynamic_ncols=True, file=sys.stderr,
-                        desc=f"{cfg.env}/{cfg.algo} x{cfg.num_runs}")
+        self.desc = f"{cfg.env}/{cfg.algo} x{cfg.num_runs}"
+        self.interactive = sys.stderr.isatty() if interactive is None else interactive
+        self.next_line = 1   # non-interactive: the next tenth of the run to report
+        self.bar = None
+        if self.interactive:
+            from tqdm.auto import tqdm
+            self.bar = tqdm(total=cfg.num_iterations, initial=initial, unit="it", dynamic_ncols=True,
+                            file=sys.stderr, desc=self.desc)
 
     def __call__(self, kind: str, seed, metrics: Dict[str, Any]) -> None:
         if kind != "iter":
@@ -52,8 +59,17 @@ class Progress:
                 post["return"] = f"{np.mean(rets):.2f}"
             if self.last_eval is not None:
                 post["eval"] = f"{self.last_eval:.2f}"
-            self.bar.set_postfix(post, refresh=False)
-            self.bar.update(1)
+            if self.bar is not None:
+                self.bar.set_postfix(post, refresh=False)
+                self.bar.update(1)
+                return
+            total = self.cfg.num_iterations
+            if it * 10 >= self.next_line * total:
+                self.next_line = it * 10 // total + 1
+                fields = " | ".join(f"{k} {v}" for k, v in post.items())
+                print(f"{self.desc}: iteration {it}/{total} ({100 * it // total}%) | {fields}", file=sys.stderr,
+                      flush=True)
 
     def close(self) -> None:
-        self.bar.close()
+        if self.bar is not None:
+            self.bar.close()

@@ -53,7 +53,7 @@ def _restore(chunks: CompiledChunks, ckpt_dir: Path, start: int, keys, cfg: Conf
 def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress: bool = True,
                  plot: bool = True, resume: Optional[Path] = None, events: Sequence[Event] = (),
                  wrap_step: Optional[Callable[[Step], Step]] = None,
-                 family: Optional[Callable] = None) -> Dict[str, Any]:
+                 family: Optional[Callable] = None, loggers: Sequence[Callable] = ()) -> Dict[str, Any]:
     """Train all runs (``cfg.seeds`` seeds x the sweep points) at once, chunk by chunk
     (``cfg.chunk_iterations``), writing the run
     directory (under ``out_root``, or ``resume``) and a checkpoint after every chunk.
@@ -61,7 +61,8 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
     ``resume``: an existing run directory to continue from its newest valid checkpoint (``cfg``
     must be that run's config; the CLI checks). ``events``: functions called after each chunk's
     metrics are written and after its checkpoint is saved (see ``Event``). ``wrap_step`` and
-    ``family``: passed to ``Engine``. Raises ``NonFiniteError`` when a loss, gradient or parameter stops being finite
+    ``family``: passed to ``Engine``. ``loggers``: factories ``make(run_dir, cfg, start_env_steps)``
+    of dashboards (``pemjax.loggers``) fed every chunk's metrics after ``metrics.jsonl``. Raises ``NonFiniteError`` when a loss, gradient or parameter stops being finite
     (nothing of that chunk is saved) and ``CheckpointError`` for a damaged run directory.
 
     Returns ``{"summary", "run_dir", "output": {"state", "metrics", "eval"}}``."""
@@ -85,6 +86,7 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
     keys, ids = seed_keys(cfg), run_ids(cfg)
     state, meta = _restore(chunks, ckpt_dir, start, keys, cfg) if start else (chunks.init(keys), {})
     log = MetricsLog(run_dir / "metrics.jsonl" if run_dir else None, cfg.seeds, start, len(cfg.sweep_points()))
+    dashboards = [make(run_dir, cfg, start * engine.algo.steps_per_iteration) for make in loggers] if run_dir else []
     if progress:
         bar = Progress(cfg, engine.algo.steps_per_iteration, initial=start)
         bar.last_eval = log.last_eval_return
@@ -100,6 +102,8 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
             guard.check(met, engine.algo.guarded, ckpt.latest(ckpt_dir) if checkpointing else None, ckpt_dir,
                         log.describe)
             log.append(met, ev)
+            for dashboard in dashboards:
+                dashboard.log_chunk(met, ev)
             mets.append(met)
             n_done += int(np.asarray(met["iteration"]).shape[1])
             if bar is not None:
@@ -115,6 +119,8 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
     finally:
         if bar is not None:
             bar.close()
+        for dashboard in dashboards:
+            dashboard.close()
 
     ev = log.eval_arrays()
     steps = engine.algo.steps_per_iteration

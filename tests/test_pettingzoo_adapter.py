@@ -86,7 +86,7 @@ def test_bad_input_is_a_one_line_error():
     with pytest.raises(ValueError, match="AutoResetWrapper"):
         envs.to_pettingzoo(EpisodeStatsWrapper(AutoResetWrapper(ToyEnv())))
     with pytest.raises(ValueError, match="render_mode"):
-        envs.to_pettingzoo(ToyEnv(), render_mode="human")
+        envs.to_pettingzoo(ToyEnv(), render_mode="ansi")
 
 
 def test_render_rgb_array():
@@ -95,3 +95,29 @@ def test_render_rgb_array():
     frame = pz.render()
     assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
     assert frame.std() > 0  # something was drawn
+
+
+def test_pettingzoo_render_test_passes_on_the_parallel_to_aec_conversion(monkeypatch):
+    """PettingZoo's own render test (every render mode in metadata, "human" included) on the AEC
+    view of the adapter; headless here, so "human" draws into matplotlib's Agg backend and the
+    adapter warns that no window can be shown."""
+    import matplotlib
+    import matplotlib.pyplot as plt
+    from pettingzoo.test import render_test
+    from pettingzoo.utils.conversions import parallel_to_aec
+
+    monkeypatch.setattr(matplotlib, "get_backend", lambda: "agg")
+    plt.switch_backend("agg")
+    warned = []
+    monkeypatch.setattr(gymnasium.logger, "warn", lambda msg, *a, **k: warned.append(msg))
+    render_test(lambda render_mode=None: parallel_to_aec(envs.to_pettingzoo(ToyEnv(), seed=0,
+                                                                           render_mode=render_mode)))
+    assert any("cannot open a window" in w for w in warned)
+    # the window holds the frame render() drew
+    pz = envs.to_pettingzoo(ToyEnv(), seed=0, render_mode="human")
+    pz.reset()
+    assert pz.render() is None
+    fig, image = pz._window
+    assert np.asarray(image.get_array()).shape[2] == 3
+    pz.close()
+    assert pz._window is None and not plt.fignum_exists(fig.number)
