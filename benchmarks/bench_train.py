@@ -8,6 +8,11 @@ ending with one deterministic evaluation of ``eval_episodes`` episodes -- the sa
 share as a real run with ``eval_every = 10`` or more. Env steps = K x num_envs x rollout_len x seeds
 per call; one env step moves every agent once.
 
+Off-policy throughput: MATD3, HATD3, MASAC, DDQN and QMIX (``--offpolicy-algos``) for 1 and 4
+seeds under HARL's off-policy MPE settings (the mpe.toml ``[algo.<name>]`` tables), past the
+warm-up, reported as env-steps/s and gradient updates/s (one update = a critic step plus its share
+of the delayed actor steps, on a batch of ``replay_batch_size`` transitions).
+
 Time to target: one run per algorithm (config ``jaxmarl-ippo-ff``, 1 seed, capped at ``--ttt-cap``
 steps) whose host callback records the wall-clock time of each evaluation; afterwards we find the
 first evaluation whose team return (mean over seeds) is >= ``--target`` and report the wall time
@@ -65,8 +70,18 @@ CONFIGS: Dict[str, Dict[str, Any]] = {
     # HARL's MPE settings = the file defaults: 20 envs x 200, 5 epochs x 1 minibatch, [128,128] ReLU+LN
     "harl-mpe": {},
 }
+#: the off-policy family under HARL's off-policy MPE settings (the mpe.toml [algo.<name>] tables:
+#: 20 envs, train every 50 steps with 50 updates of batch 1000 from a 1e6 buffer, [128,128] ReLU),
+#: timed past the warm-up (warmup_steps 0) so that every timed iteration updates
+OFFPOLICY_CONFIG = "harl-mpe-offpolicy"
+OFFPOLICY_OVERRIDES: Dict[str, Any] = {"warmup_steps": 0}
+OFFPOLICY_ALGOS = ("matd3", "hatd3", "masac", "ddqn", "qmix")
+#: the loss whose finiteness each family's timed runs must keep
+LOSS_KEY = {"matd3": "critic_loss", "hatd3": "critic_loss", "masac": "critic_loss", "ddqn": "q_loss",
+            "qmix": "q_loss"}
 ALGO_LABEL = {"pem_happo": "PEM+HAPPO", "mappo": "MAPPO", "happo": "HAPPO", "haa2c": "HAA2C",
-              "pem_haa2c": "PEM+HAA2C", "pem_mappo": "PEM+MAPPO"}
+              "pem_haa2c": "PEM+HAA2C", "pem_mappo": "PEM+MAPPO", "matd3": "MATD3", "hatd3": "HATD3",
+              "masac": "MASAC", "ddqn": "DDQN", "qmix": "QMIX"}
 
 QUOTED = "quoted, measured before this project, not in this run"
 #: peer figures measured on this 2-core CPU before the project (from the issue text)
@@ -108,6 +123,9 @@ def load_average() -> Optional[List[float]]:
 
 # ---- configuration ---------------------------------------------------------------------------------
 def make_config(config_name: str, algo: str, extra: Dict[str, Any]):
+    if config_name == OFFPOLICY_CONFIG:   # DDQN / QMIX act on spread's discrete action space
+        disc = {"env_kwargs": {"continuous": False}} if algo in ("ddqn", "qmix") else {}
+        return load_config(ENV, algo, {**OFFPOLICY_OVERRIDES, **disc, **extra})
     return load_config(ENV, algo, {**CONFIGS[config_name], **extra})
 
 
@@ -149,7 +167,7 @@ def iters_per_call(sec_per_iter: Optional[float], min_seconds: float, cap: int =
 def measure_throughput(config_name: str, algo: str, seeds: int, iters: int, min_seconds: float,
                        overrides: Dict[str, Any]) -> Dict[str, Any]:
     base = make_config(config_name, algo, overrides)
-    cfg = make_config(config_name, algo, {**overrides, "seeds": seeds, "total_steps": iters * base.batch_size,
+    cfg = make_config(config_name, algo, {**overrides, "seeds": seeds, "total_steps": iters * base.iteration_steps,
                                           "eval_every": iters})
     train = make_train(cfg)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
@@ -167,16 +185,23 @@ def measure_throughput(config_name: str, algo: str, seeds: int, iters: int, min_
             t0 = time.perf_counter()
             out = jax.block_until_ready(compiled(keys, ids))
             times.append(time.perf_counter() - t0)
-    if not np.all(np.isfinite(np.asarray(out["metrics"]["critic_loss"]))):
-        raise RuntimeError(f"{config_name}/{algo}: non-finite critic loss during the benchmark")
-    steps_per_call = cfg.num_iterations * cfg.batch_size * seeds
+    loss = LOSS_KEY.get(algo, "critic_loss")
+    if not np.all(np.isfinite(np.asarray(out["metrics"][loss]))):
+        raise RuntimeError(f"{config_name}/{algo}: non-finite {loss.replace('_', ' ')} during the benchmark")
+    steps_per_call = cfg.num_iterations * cfg.iteration_steps * seeds
     total = sum(times)
-    return {"config": config_name, "algo": algo, "seeds": seeds, "iters_per_call": cfg.num_iterations,
-            "calls": len(times), "timed_s": total, "compile_s": compile_s,
-            "steps_per_s": steps_per_call * len(times) / total,
-            "steps_per_s_per_seed": steps_per_call * len(times) / total / seeds,
-            "sec_per_iter": total / len(times) / cfg.num_iterations,
-            "batch_per_seed": cfg.batch_size}
+    res = {"config": config_name, "algo": algo, "seeds": seeds, "iters_per_call": cfg.num_iterations,
+           "calls": len(times), "timed_s": total, "compile_s": compile_s,
+           "steps_per_s": steps_per_call * len(times) / total,
+           "steps_per_s_per_seed": steps_per_call * len(times) / total / seeds,
+           "sec_per_iter": total / len(times) / cfg.num_iterations,
+           "batch_per_seed": cfg.iteration_steps}
+    if algo in OFFPOLICY_ALGOS:   # gradient updates (critic step + its share of delayed actor steps), all seeds
+        if not np.all(np.asarray(out["metrics"]["updating"]) == 1):
+            raise RuntimeError(f"{config_name}/{algo}: an iteration skipped its updates during the benchmark")
+        updates_per_call = cfg.num_iterations * cfg.update_per_train * cfg.train_interval * seeds
+        res.update({"updates_per_s": updates_per_call * len(times) / total, "replay_batch": cfg.replay_batch_size})
+    return res
 
 
 def peer_for(config_name: str, seeds: int) -> Optional[str]:
@@ -291,6 +316,18 @@ def throughput_table(rows: Sequence[Dict[str, Any]], comparable: bool = True) ->
     return "\n".join(lines)
 
 
+def offpolicy_table(rows: Sequence[Dict[str, Any]]) -> str:
+    lines = ["| config | algo | seeds | iters/call | compile s | env-steps/s (all seeds) | per seed | "
+             "gradient updates/s (all seeds) | per seed | replay batch |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {r['config']} | {ALGO_LABEL.get(r['algo'], r['algo'])} | {r['seeds']} | "
+                     f"{r['iters_per_call']} | {r['compile_s']:.1f} | {fmt_rate(r['steps_per_s'])} | "
+                     f"{fmt_rate(r['steps_per_s_per_seed'])} | {fmt_rate(r['updates_per_s'])} | "
+                     f"{fmt_rate(r['updates_per_s'] / r['seeds'])} | {r['replay_batch']} |")
+    return "\n".join(lines)
+
+
 def ttt_table(rows: Sequence[Dict[str, Any]]) -> str:
     peer = PEERS["jaxmarl_ippo_ff_to_-70"]
     lines = ["| config | algo | seeds | target | reached at env steps | wall s (excl. compile) | "
@@ -316,7 +353,7 @@ def ttt_table(rows: Sequence[Dict[str, Any]]) -> str:
 
 
 def goals(tp: Sequence[Dict[str, Any]], ttt: Sequence[Dict[str, Any]], target: float,
-          comparable: bool = True) -> List[Dict[str, Any]]:
+          comparable: bool = True, off: Sequence[Dict[str, Any]] = ()) -> List[Dict[str, Any]]:
     """Pass/fail of the issue's goals; a goal whose measurement was not run is 'not measured', and
     none is judged when --set changed the named configurations (``comparable`` False)."""
     def rate(config, algo, seeds=1):
@@ -347,7 +384,10 @@ def goals(tp: Sequence[Dict[str, Any]], ttt: Sequence[Dict[str, Any]], target: f
     for algo in ("pem_happo", "mappo"):
         add(f"{ALGO_LABEL[algo]} 1 seed >= 10x HARL HAPPO (1.3e3, quoted)", "harl-mpe",
             rate("harl-mpe", algo), 10 * harl, unit="env-steps/s")
-    compiles = [r["compile_s"] for r in tp] + [r["compile_s"] for r in ttt]
+    m4 = next((r for r in off if (r["algo"], r["seeds"]) == ("matd3", 4)), None)
+    add("MATD3 5M steps x 4 seeds in < 30 min (projected from the 4-seed rate, compile excluded)",
+        OFFPOLICY_CONFIG, None if m4 is None else 5e6 * 4 / m4["steps_per_s"], 1800.0, higher_better=False, unit="s")
+    compiles = [r["compile_s"] for r in (*tp, *off, *ttt)]
     add("every compile <= 60 s (max over all compiles)", "all", max(compiles) if compiles else None, 60.0,
         higher_better=False, unit="s")
     for algo in ("mappo", "pem_happo"):
@@ -405,6 +445,10 @@ def _int_list(text: str, flag: str) -> List[int]:
 def parse_args(argv=None) -> argparse.Namespace:
     p = OneLineParser(prog="bench_train", description=__doc__.splitlines()[0])
     p.add_argument("--algos", default="pem_happo,mappo", help="comma-separated, from: " + ", ".join(ALGOS))
+    p.add_argument("--offpolicy-algos", default=",".join(OFFPOLICY_ALGOS),
+                   help="off-policy algorithms timed under HARL's off-policy MPE settings (comma-separated, from: "
+                        + ", ".join(OFFPOLICY_ALGOS) + "; 'none' to skip; default all)")
+    p.add_argument("--offpolicy-seeds", default=None, help="vmapped seed counts for them (default 1,4; --quick: 1)")
     p.add_argument("--seeds-list", default=None, help="vmapped seed counts (default 1,8,32; --quick: 1,8)")
     p.add_argument("--configs", default=",".join(CONFIGS), help="comma-separated, from: " + ", ".join(CONFIGS))
     p.add_argument("--min-seconds", type=float, default=None,
@@ -426,6 +470,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     a.algos = _list(a.algos, "--algos", ALGOS)
     a.configs = _list(a.configs, "--configs", tuple(CONFIGS))
     a.seeds_list = _int_list(a.seeds_list or ("1,8" if a.quick else "1,8,32"), "--seeds-list")
+    a.offpolicy_algos = [] if a.offpolicy_algos.strip() == "none" else _list(a.offpolicy_algos, "--offpolicy-algos",
+                                                                              OFFPOLICY_ALGOS)
+    a.offpolicy_seeds = _int_list(a.offpolicy_seeds or ("1" if a.quick else "1,4"), "--offpolicy-seeds")
     if a.min_seconds is None:
         a.min_seconds = 1.5 if a.quick else 3.0
     if not (a.min_seconds >= 0 and math.isfinite(a.min_seconds)):
@@ -443,6 +490,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         for c in a.configs:  # bad keys/values fail now, before anything compiles
             for algo in a.algos:
                 make_config(c, algo, a.overrides)
+        for algo in a.offpolicy_algos:
+            make_config(OFFPOLICY_CONFIG, algo, a.overrides)
     except ConfigError as e:
         _fail(str(e))
     return a
@@ -474,6 +523,19 @@ def main(argv=None) -> int:
                 print(f"  {c}{tag} {ALGO_LABEL.get(algo, algo)} x{seeds}: {fmt_rate(r['steps_per_s'])} env-steps/s "
                       f"(compile {r['compile_s']:.1f} s, {r['calls']} calls x {r['iters_per_call']} it)", flush=True)
 
+    off: List[Dict[str, Any]] = []
+    for algo in a.offpolicy_algos:
+        prev = None
+        for seeds in sorted(a.offpolicy_seeds):
+            est = prev["sec_per_iter"] * seeds / prev["seeds"] if prev else None
+            r = measure_throughput(OFFPOLICY_CONFIG, algo, seeds, iters_per_call(est, a.min_seconds), a.min_seconds,
+                                   a.overrides)
+            off.append(r)
+            prev = r
+            print(f"  {OFFPOLICY_CONFIG}{tag} {ALGO_LABEL[algo]} x{seeds}: {fmt_rate(r['steps_per_s'])} env-steps/s, "
+                  f"{fmt_rate(r['updates_per_s'])} updates/s (compile {r['compile_s']:.1f} s, {r['calls']} calls x "
+                  f"{r['iters_per_call']} it)", flush=True)
+
     ttt: List[Dict[str, Any]] = []
     if not a.skip_time_to_target:
         for algo in [x for x in ("mappo", "pem_happo") if x in a.algos] or a.algos[:1]:
@@ -484,10 +546,14 @@ def main(argv=None) -> int:
                      if r["reached"] else f"not reached within {r['cap_steps']:,} steps")
             print(f"  time to {a.target:g}: jaxmarl-ippo-ff{tag} {ALGO_LABEL.get(algo, algo)}: {state}", flush=True)
 
-    g = goals(tp, ttt, a.target, comparable=not a.overrides)
+    g = goals(tp, ttt, a.target, comparable=not a.overrides, off=off)
     load_end = load_average()
     print(f"\n## Training throughput on {ENV} (env-steps/s; config named per row{tag})\n")
     print(throughput_table(tp, comparable=not a.overrides))
+    if off:
+        print(f"\n## Off-policy training throughput on {ENV} ({OFFPOLICY_CONFIG}: the mpe.toml [algo.<name>] "
+              f"tables, HARL's off-policy settings, timed past the warm-up{tag})\n")
+        print(offpolicy_table(off))
     if ttt:
         print(f"\n## Wall time to eval team return >= {a.target:g} ({ENV}, eval every {a.ttt_eval_every} "
               f"iterations){tag}\n")
@@ -500,7 +566,8 @@ def main(argv=None) -> int:
     out = Path(a.out)
     result = {"env": ENV, "machine": info, "load_average_start": load_start, "load_average_end": load_end,
               "args": {k: v for k, v in vars(a).items()}, "configs": {c: CONFIGS[c] for c in a.configs},
-              "peers_quoted": {"note": QUOTED, **PEERS}, "throughput": tp, "time_to_target": ttt, "goals": g}
+              "peers_quoted": {"note": QUOTED, **PEERS}, "throughput": tp, "offpolicy_throughput": off,
+              "time_to_target": ttt, "goals": g}
     write_json(out, _finite(result), default=str)
     print(f"wrote {out}")
     return 0

@@ -110,7 +110,7 @@ def main(argv=None) -> int:
     out_dir, runs_root = Path(a.out), Path(a.runs)
     rows = []
     for (env, algo), cfg in a.configs.items():
-        print(f"== {env} / {_study.label(algo)}: {cfg.seeds} seeds x {cfg.num_iterations * cfg.batch_size:,} "
+        print(f"== {env} / {_study.label(algo)}: {cfg.seeds} seeds x {cfg.num_iterations * cfg.iteration_steps:,} "
               f"steps", flush=True)
         rows.append(run_one(cfg, runs_root, progress=not a.no_progress))
     print()

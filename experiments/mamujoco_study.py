@@ -125,7 +125,7 @@ def main(argv=None) -> int:
         if (env, algo) in done:
             print(f"== {env} / {_study.label(algo)}: kept from {json_path}", flush=True)
             continue
-        print(f"== {env} / {_study.label(algo)}: {cfg.seeds} seeds x {cfg.num_iterations * cfg.batch_size:,} steps",
+        print(f"== {env} / {_study.label(algo)}: {cfg.seeds} seeds x {cfg.num_iterations * cfg.iteration_steps:,} steps",
               flush=True)
         r = _study.train_row(cfg, runs_root, not a.no_progress, "eval_return")
         r["machine"] = machine()

@@ -1,4 +1,4 @@
-"""The paper's Table 1 measured: every registered algorithm on MPE spread and reference.
+"""The paper's Table 1 measured: its eight algorithms on MPE spread and reference.
 
 Continuous actions, HARL's MPE settings (``pemjax/configs/mpe.toml``), ``--seeds`` seeds trained at
 once per (env, algo) cell, on PettingZoo 1.22's v2 tasks by default (what the paper ran; ``--mpe-version
@@ -16,7 +16,8 @@ bootstrap 95% CI, per env and over both envs (stratified). The figure: eval curv
 bands, one panel per env (the paper's Fig. 1).
 
     python experiments/mpe_table1.py [--steps 2e6] [--seeds 8] [--envs spread,reference]
-        [--algos ...every registered algorithm...] [--mpe-version v2|v3] [--resume]
+        [--algos mappo,happo,pem_happo,haa2c,pem_haa2c,hatrpo,matd3,hatd3 (the default)]
+        [--mpe-version v2|v3] [--resume]
         [--out experiments/results] [--runs runs/mpe_table1] [--no-progress]
 
 Writes ``mpe_table1_<version>.json`` / ``.png`` into ``--out``.
@@ -36,7 +37,6 @@ import _study  # the sibling module: this script's directory is first on sys.pat
 if __name__ == "__main__":
     _study.single_threaded_eigen()
 
-from pemjax.algorithms import ALGOS  # noqa: E402
 from pemjax.atomic import write_json  # noqa: E402
 from pemjax.cliutil import OneLineParser, failer  # noqa: E402
 from pemjax.config import load_config  # noqa: E402
@@ -56,13 +56,15 @@ PAPER = {
                   "pem_haa2c": (-30.61, -37.70, 3.32), "hatrpo": (-11.11, -23.89, 9.95),
                   "matd3": (-9.54, -13.39, 3.42), "hatd3": (-9.21, -13.07, 3.31)},
 }
+#: the paper's Table 1 rows (MATD3 / HATD3 are the off-policy family, on the same continuous tasks)
+TABLE1_ALGOS = tuple(PAPER["spread"])
 DEFAULT_STEPS = "2e6"
 fail = failer("mpe_table1")
 
 
 def parse_args(argv=None):
     p = OneLineParser(prog="mpe_table1", description=__doc__.splitlines()[0])
-    _study.add_common_arguments(p, "mpe_table1", DEFAULT_STEPS, ENVS, ENVS, ALGOS, default_seeds=8)
+    _study.add_common_arguments(p, "mpe_table1", DEFAULT_STEPS, ENVS, ENVS, TABLE1_ALGOS, default_seeds=8)
     p.add_argument("--mpe-version", choices=("v2", "v3"), default="v2",
                    help="v2 (PettingZoo 1.22, the paper's tasks, default) or v3 (mpe2, this project's default env)")
     p.add_argument("--resume", action="store_true",
@@ -165,7 +167,7 @@ def main(argv=None) -> int:
             print(f"== {env} / {_study.label(algo)}: kept from {json_path}", flush=True)
             continue
         print(f"== {env} {a.mpe_version} / {_study.label(algo)}: {cfg.seeds} seeds x "
-              f"{cfg.num_iterations * cfg.batch_size:,} steps", flush=True)
+              f"{cfg.num_iterations * cfg.iteration_steps:,} steps", flush=True)
         r = _study.train_row(cfg, runs_root, not a.no_progress, "eval_return")
         r["stats"] = cell_stats(r)
         rows.append(r)

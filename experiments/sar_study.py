@@ -135,7 +135,7 @@ def main(argv=None) -> int:
               + ", ".join(f"{k} {v['mean']:.3f} ± {v['ci95']:.3f}" for k, v in base[env].items()), flush=True)
     rows = []
     for (env, algo), cfg in a.configs.items():
-        print(f"== {env} / {_study.label(algo)}: {cfg.seeds} seeds x {cfg.num_iterations * cfg.batch_size:,} "
+        print(f"== {env} / {_study.label(algo)}: {cfg.seeds} seeds x {cfg.num_iterations * cfg.iteration_steps:,} "
               f"steps", flush=True)
         rows.append(run_one(cfg, runs_root, progress=not a.no_progress))
     print()

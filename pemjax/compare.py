@@ -70,7 +70,7 @@ def compare(run_dirs: Sequence[Path], metric: str = "eval_return", out: Optional
     first = runs[0]
     for r in runs[1:]:
         for what, key in (("environment", lambda c: (c.env, sorted(c.env_kwargs.items()))),
-                          ("step budget", lambda c: c.num_iterations * c.batch_size)):
+                          ("step budget", lambda c: c.num_iterations * c.iteration_steps)):
             if key(r["cfg"]) != key(first["cfg"]):
                 raise ConfigError(f"compare: {r['dir'].name} and {first['dir'].name} differ in their {what} "
                                   f"({key(r['cfg'])} vs {key(first['cfg'])}); compare runs of one task and budget")

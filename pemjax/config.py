@@ -24,6 +24,7 @@ CONFIG_DIR = Path(__file__).parent / "configs"
 #: float hyperparameters that change neither shapes nor control flow: ``sweep`` may trace them
 SWEEPABLE = ("clip", "entropy_coef", "gamma", "gae_lambda", "actor_lr", "critic_lr", "adam_eps", "max_grad_norm",
              "huber_delta", "value_loss_coef", "kl_threshold", "backtrack_coeff", "accept_ratio", "cg_damping",
+             "polyak", "expl_noise", "policy_noise", "noise_clip", "alpha_lr", "epsilon_finish",
              "pem.beta", "pem.beta0", "pem.coef")
 
 ACTIVATIONS = ("relu", "tanh")
@@ -91,6 +92,36 @@ class Config:
     cg_iters: int = 10
     cg_damping: float = 0.1
     cg_residual_tol: float = 1e-10
+    #: the off-policy family (MATD3, HATD3, MASAC, DDQN, QMIX; HARL's off-policy defaults): a replay
+    #: buffer of buffer_size transitions per run, batches of replay_batch_size, warmup_steps env steps
+    #: of random actions first; an iteration = train_interval vectorised env steps, then
+    #: update_per_train x train_interval updates in groups of policy_freq (TD3's delayed actor);
+    #: targets move by polyak
+    buffer_size: int = 1_000_000
+    replay_batch_size: int = 1000
+    warmup_steps: int = 10_000
+    train_interval: int = 50
+    update_per_train: int = 1
+    polyak: float = 0.005
+    #: TD3: exploration noise, target-policy smoothing noise and its clip (all x half the action
+    #: range), actor update every policy_freq critic updates; HATD3's agent order fixed or random
+    expl_noise: float = 0.1
+    policy_noise: float = 0.2
+    noise_clip: float = 0.5
+    policy_freq: int = 2
+    fixed_order: bool = False
+    #: MASAC: initial temperature, its learning rate, tuned automatically (target entropy -|A_i|)
+    alpha: float = 1.0
+    alpha_lr: float = 3e-4
+    auto_alpha: bool = True
+    #: DDQN / QMIX: epsilon-greedy from epsilon_start to epsilon_finish over epsilon_anneal_steps env
+    #: steps, one Q network shared by the agents (one-hot id appended) or one each, QMIX's mixer
+    epsilon_start: float = 1.0
+    epsilon_finish: float = 0.05
+    epsilon_anneal_steps: int = 100_000
+    share_q_params: bool = True
+    mixer_embed: int = 32
+    hypernet_hidden: int = 64
     huber_delta: float = 10.0
     use_huber: bool = True
     value_clip: bool = True
@@ -118,8 +149,15 @@ class Config:
         return self.num_envs * self.rollout_len
 
     @property
+    def iteration_steps(self) -> int:
+        """Environment steps one iteration takes per seed: the on-policy rollout (``batch_size``), or
+        the off-policy family's ``train_interval`` vectorised steps."""
+        from pemjax.algorithms import family_of
+        return self.num_envs * (self.train_interval if family_of(self.algo) == "offpolicy" else self.rollout_len)
+
+    @property
     def num_iterations(self) -> int:
-        return max(1, math.ceil(self.total_steps / self.batch_size))
+        return max(1, math.ceil(self.total_steps / self.iteration_steps))
 
     @property
     def chunk_iterations(self) -> int:
@@ -174,6 +212,10 @@ ALGO_DEFAULTS: Dict[str, Dict[str, Any]] = {
     "pem_haa2c": {"pem": {"mode": "scalar"}},
     "pem_hatrpo": {"pem": {"mode": "scalar"}},
     "pem_mappo": {"pem": {"mode": "scalar"}},
+    # the off-policy family has no PEM variant; policy_freq is TD3's (1 = every update elsewhere)
+    "masac": {"policy_freq": 1},
+    "ddqn": {"policy_freq": 1},
+    "qmix": {"policy_freq": 1},
 }
 
 
@@ -307,7 +349,7 @@ def validate(cfg: Config) -> Config:
         if k not in allowed_kw:
             _fail(f"env_kwargs.{k}", cfg.env_kwargs[k], f"valid keywords for {cfg.env}: {', '.join(allowed_kw)}")
     try:  # the environment checks its own keyword values (cheap: nothing is traced)
-        envs.make(cfg.env, **dict(cfg.env_kwargs))
+        env = envs.make(cfg.env, **dict(cfg.env_kwargs))
     except (ValueError, TypeError) as e:
         raise ConfigError(f"config: env_kwargs={dict(cfg.env_kwargs)!r} rejected by {cfg.env!r}: {e}") from None
     except ImportError as e:  # an optional extra (brax for the MA-MuJoCo tasks) is not installed
@@ -333,6 +375,9 @@ def validate(cfg: Config) -> Config:
         v = getattr(cfg, key)
         if not (v >= 0 and math.isfinite(v)):
             _fail(key, v, "must be a finite number >= 0")
+    from pemjax.algorithms import family_of
+    if family_of(cfg.algo) == "offpolicy":
+        _validate_offpolicy(cfg, env)
     if cfg.algo_base == "hatrpo" and cfg.pem.mode == "gradient":
         _fail("pem.mode", cfg.pem.mode, "hatrpo takes one trust-region step on a scalar objective: use off or scalar")
     if not (0 < cfg.clip < 1):
@@ -348,7 +393,7 @@ def validate(cfg: Config) -> Config:
     if cfg.checkpoint_every is not None and (cfg.checkpoint_every < 0 or cfg.checkpoint_every % cfg.eval_every):
         _fail("checkpoint_every", cfg.checkpoint_every,
               f"must be 0 (no checkpoints) or a positive multiple of eval_every={cfg.eval_every}")
-    if cfg.num_iterations * cfg.batch_size >= 2**31:  # step counters are int32 on device
+    if cfg.num_iterations * cfg.iteration_steps >= 2**31:  # step counters are int32 on device
         _fail("total_steps", cfg.total_steps, "must stay below 2**31 env steps per seed (int32 counters)")
     if cfg.batch_size % cfg.num_minibatch:
         _fail("num_minibatch", cfg.num_minibatch,
@@ -374,6 +419,40 @@ def validate(cfg: Config) -> Config:
     if not math.isfinite(p.coef):
         _fail("pem.coef", p.coef, "must be a finite number")
     return cfg
+
+
+def _validate_offpolicy(cfg: Config, env) -> None:
+    from pemjax.algorithms import ACTION_SPACE
+
+    needs = ACTION_SPACE[cfg.algo]
+    if (needs == "continuous") != bool(env.continuous):
+        _fail("algo", cfg.algo, f"needs {needs} actions but {cfg.env} is set to "
+                                f"{'continuous' if env.continuous else 'discrete'} ones"
+                                + (" (drop --discrete)" if needs == "continuous" else " (add --discrete)"))
+    if cfg.pem.mode != "off":
+        _fail("pem.mode", cfg.pem.mode, f"{cfg.algo} has no PEM variant: use off")
+    for key in ("buffer_size", "replay_batch_size", "train_interval", "update_per_train", "policy_freq",
+                "mixer_embed", "hypernet_hidden"):
+        if getattr(cfg, key) < 1:
+            _fail(key, getattr(cfg, key), "must be a positive integer (>= 1)")
+    for key in ("warmup_steps", "epsilon_anneal_steps"):
+        if getattr(cfg, key) < 0:
+            _fail(key, getattr(cfg, key), "must be an integer >= 0")
+    if cfg.replay_batch_size > cfg.buffer_size:
+        _fail("replay_batch_size", cfg.replay_batch_size, f"must not exceed buffer_size={cfg.buffer_size}")
+    updates = cfg.update_per_train * cfg.train_interval
+    if updates % cfg.policy_freq:
+        _fail("policy_freq", cfg.policy_freq, f"must divide update_per_train x train_interval = {updates} (the "
+                                              f"updates of an iteration come in groups of policy_freq)")
+    for key in ("polyak", "epsilon_start", "epsilon_finish"):
+        if not 0 <= getattr(cfg, key) <= 1:
+            _fail(key, getattr(cfg, key), "must lie in [0, 1]")
+    for key in ("expl_noise", "policy_noise", "noise_clip"):
+        if not (getattr(cfg, key) >= 0 and math.isfinite(getattr(cfg, key))):
+            _fail(key, getattr(cfg, key), "must be a finite number >= 0")
+    for key in ("alpha", "alpha_lr"):
+        if not (getattr(cfg, key) > 0 and math.isfinite(getattr(cfg, key))):
+            _fail(key, getattr(cfg, key), "must be a finite number > 0")
 
 
 def env_defaults(env: str) -> Dict[str, Any]:

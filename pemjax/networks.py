@@ -153,3 +153,47 @@ class Policy:
         if self.continuous:
             return D.gaussian_kl(out0, std0, out1, std1, amask)
         return D.categorical_kl(out0, out1, amask)
+
+
+# ---- the off-policy family's networks (HARL's plain MLPs: no LayerNorm unless asked) -------------
+def torch_linear_init():
+    """PyTorch's default ``nn.Linear`` kernel init (uniform +-1/sqrt(fan_in)), which HARL's
+    off-policy networks keep; biases start at zero here."""
+    return nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
+
+
+class PlainMLP(nn.Module):
+    """``Dense -> activation`` per hidden layer, then a ``Dense(out)`` head; optional input mask."""
+    hidden: Sequence[int]
+    out: int
+    activation: str = "relu"
+    layer_norm: bool = False
+
+    @nn.compact
+    def __call__(self, x, mask=None):
+        if mask is not None:
+            x = MaskedLayerNorm()(x, mask) if self.layer_norm else jnp.where(mask, x, 0.0)
+        for h in self.hidden:
+            x = _ACT[self.activation](nn.Dense(h, kernel_init=torch_linear_init())(x))
+        return nn.Dense(self.out, kernel_init=torch_linear_init())(x)
+
+
+class QMixer(nn.Module):
+    """QMIX's monotonic mixer (Rashid et al., 2018): ``Q_tot = w2 . elu(W1 q + b1) + b2`` with
+    ``W1 = |hyper_w1(s)|``, ``w2 = |hyper_w2(s)|`` (non-negative, so dQ_tot/dq_i >= 0), ``b1`` linear
+    in ``s`` and ``b2`` a one-hidden-layer MLP of ``s``. ``q [..., N]``, ``state [..., G]``."""
+    num_agents: int
+    embed: int = 32
+    hyper_hidden: int = 64
+
+    @nn.compact
+    def __call__(self, q, state):
+        n, e = self.num_agents, self.embed
+        h1 = nn.relu(nn.Dense(self.hyper_hidden, name="hyper_w1_hidden")(state))
+        w1 = jnp.abs(nn.Dense(e * n, name="hyper_w1")(h1)).reshape(state.shape[:-1] + (n, e))
+        b1 = nn.Dense(e, name="hyper_b1")(state)
+        hidden = nn.elu(jnp.einsum("...n,...ne->...e", q, w1) + b1)
+        h2 = nn.relu(nn.Dense(self.hyper_hidden, name="hyper_w2_hidden")(state))
+        w2 = jnp.abs(nn.Dense(e, name="hyper_w2")(h2))
+        b2 = nn.Dense(1, name="hyper_b2")(nn.relu(nn.Dense(e, name="hyper_b2_hidden")(state)))[..., 0]
+        return jnp.sum(hidden * w2, axis=-1) + b2

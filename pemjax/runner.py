@@ -4,6 +4,7 @@ curve. Every file is written atomically (``pemjax.atomic``). The runs are the co
 its sweep points (``pemjax.devices``)."""
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 from typing import Any, Callable, Dict, Optional, Sequence
@@ -14,7 +15,7 @@ import numpy as np
 from pemjax import checkpoint as ckpt
 from pemjax import guard, report
 from pemjax.atomic import atomic_write
-from pemjax.config import Config
+from pemjax.config import Config, ConfigError
 from pemjax.devices import run_ids, run_sharding, seed_keys
 from pemjax.guard import NonFiniteError
 from pemjax.metrics_log import MetricsLog
@@ -37,6 +38,32 @@ def new_run_dir(root: Path, cfg: Config) -> Path:
         path, i = base.with_name(f"{base.name}-{i}"), i + 1
     path.mkdir(parents=True)
     return path
+
+
+def _available_memory() -> Optional[int]:
+    """Bytes of memory available now (Linux ``MemAvailable``), or None where unknown."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def check_memory(cfg: Config, state_shapes) -> None:
+    """Print the training state's size when it is large (replay buffers) and refuse, with the
+    figure, a run whose state alone would not fit in the memory available."""
+    total = sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(state_shapes))
+    per_run = total / cfg.num_runs
+    if total > 256 * 2 ** 20:
+        print(f"training state: {per_run / 2 ** 20:,.0f} MiB per run, {total / 2 ** 30:.2f} GiB for "
+              f"{cfg.num_runs} runs (replay buffers included)", file=sys.stderr)
+    available = _available_memory()
+    if available is not None and total > 0.9 * available:
+        raise ConfigError(f"config: the training state needs {total / 2 ** 30:.2f} GiB ({per_run / 2 ** 20:,.0f} MiB "
+                          f"per run x {cfg.num_runs} runs) but {available / 2 ** 30:.2f} GiB are available; lower "
+                          f"buffer_size, seeds or num_envs")
 
 
 def _restore(chunks: CompiledChunks, ckpt_dir: Path, start: int, keys, cfg: Config):
@@ -77,6 +104,7 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
     bar: Optional[Progress] = None   # opened once the run directory exists; the callback reads it then
     engine = Engine(cfg, callback=(lambda *a: bar(*a)) if progress else None, wrap_step=wrap_step, family=family)
     chunks = CompiledChunks(engine, run_sharding(cfg))   # env, networks, validation: fails before any file
+    check_memory(cfg, jax.eval_shape(chunks.init, seed_keys(cfg)))
     if run_dir is None and out_root is not None:
         run_dir = new_run_dir(out_root, cfg)
         atomic_write(run_dir / "config.json", cfg.to_json())

@@ -12,8 +12,13 @@ Tests whose time goes into running long rollouts rather than compiling them (the
 fuzzing) are marked ``optimized`` and compile at the default level.
 """
 import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
 
 #: XLA_FLAGS as the user gave them (what a production run would use)
 USER_XLA_FLAGS = os.environ.get("XLA_FLAGS", "")
@@ -28,6 +33,47 @@ def production_env(env=None) -> dict:
     env["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "0"
     env["XLA_FLAGS"] = USER_XLA_FLAGS
     return env
+
+
+# The CLI with a host-loop event that SIGKILLs the process at "<event>:<chunk>" (argv[1], or "" for
+# none): "metrics" = after the chunk's metrics are written, before its checkpoint; "checkpoint" =
+# right after its checkpoint. Faults come in through run_training's ``events``, never a test switch.
+KILLABLE_CLI = r"""
+import os, signal, sys
+from pemjax.cli import main
+at = sys.argv[1]
+def kill(event, chunk):
+    if f"{event}:{chunk}" == at:
+        os.kill(os.getpid(), signal.SIGKILL)
+sys.exit(main(sys.argv[2:], events=[kill]))
+"""
+
+
+def start_cli(argv, cache: Path, kill: str = "") -> subprocess.Popen:
+    """Start ``pemjax.cli.main(argv)`` in its own process at XLA's production settings, sharing the
+    persistent compilation cache ``cache`` (``.communicate()`` waits for it)."""
+    env = {**production_env(), "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(cache),
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+    return subprocess.Popen([sys.executable, "-c", KILLABLE_CLI, kill, *map(str, argv)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+
+
+def assert_iteration_traces(cfg, n_agents: int, obs_dim: int) -> None:
+    """One training iteration of ``cfg`` traces (``jax.eval_shape``: nothing compiles) with the shapes
+    its family promises: per-agent entropies and a critic loss (on-policy), or the off-policy
+    family's update flag and its learner's losses."""
+    import jax
+    from pemjax.algorithms import family_of
+    from pemjax.train import Engine
+
+    tr = Engine(cfg).algo
+    ts, met = jax.eval_shape(tr.iteration, jax.eval_shape(tr.init, jax.random.PRNGKey(0)))
+    assert ts.obs.shape == (cfg.num_envs, n_agents, obs_dim), cfg.algo
+    if family_of(cfg.algo) == "onpolicy":
+        assert met["entropy_per_agent"].shape == (n_agents,) and met["critic_loss"].shape == (), cfg.algo
+    else:
+        loss = "q_loss" if cfg.algo in ("ddqn", "qmix") else "critic_loss"
+        assert met["updating"].shape == () and met[loss].shape == (), cfg.algo
 
 
 @pytest.fixture(autouse=True)

@@ -28,6 +28,8 @@ def _load(rel: str):
     ("benchmarks/bench_train.py", ["--min-seconds", "-1"], ">= 0"),
     ("benchmarks/bench_train.py", ["--set", "num_minibatch=7"], "must divide"),
     ("benchmarks/bench_train.py", ["--ttt-cap", "1.5"], "whole number"),
+    ("benchmarks/bench_train.py", ["--offpolicy-algos", "matd3,happo"], "unknown 'happo'"),
+    ("benchmarks/bench_train.py", ["--offpolicy-seeds", "x"], "positive integers"),
     ("experiments/learning_check.py", ["--envs", "spread,moon"], "unknown 'moon'"),
     ("experiments/learning_check.py", ["--algos", "ppo"], "unknown 'ppo'"),
     ("experiments/learning_check.py", ["--steps", "0"], ">= 1"),
@@ -105,7 +107,8 @@ def test_bench_train_tiny_run(tmp_path, capsys):
     argv = ["--configs", "jaxmarl-ippo-ff", "--algos", "mappo", "--seeds-list", "2", "--min-seconds", "0",
             "--skip-time-to-target", "--set", "num_envs=2", "--set", "rollout_len=8", "--set", "hidden=[8]",
             "--set", "num_minibatch=2", "--set", "critic_num_minibatch=2", "--set", "eval_episodes=2",
-            "--out", str(out)]
+            "--offpolicy-algos", "qmix", "--offpolicy-seeds", "2", "--set", "train_interval=4",
+            "--set", "buffer_size=64", "--set", "replay_batch_size=8", "--out", str(out)]
     assert _load("benchmarks/bench_train.py").main(argv) == 0
     stdout = capsys.readouterr().out
     assert "| jaxmarl-ippo-ff | MAPPO | 2 | 10 |" in stdout
@@ -115,6 +118,12 @@ def test_bench_train_tiny_run(tmp_path, capsys):
     # steps/s is (iterations x batch x seeds x calls) / timed seconds, batch = 2 envs x 8 steps
     assert row["batch_per_seed"] == 16 and row["iters_per_call"] == 10
     assert row["steps_per_s"] == pytest.approx(10 * 16 * 2 * row["calls"] / row["timed_s"])
+    (off,) = res["offpolicy_throughput"]
+    # off-policy: an iteration = 4 vectorised steps of 2 envs and 1 x 4 updates, for each of 2 seeds
+    assert (off["algo"], off["seeds"], off["batch_per_seed"], off["replay_batch"]) == ("qmix", 2, 8, 8)
+    assert off["steps_per_s"] == pytest.approx(off["iters_per_call"] * 8 * 2 * off["calls"] / off["timed_s"])
+    assert off["updates_per_s"] == pytest.approx(off["iters_per_call"] * 4 * 2 * off["calls"] / off["timed_s"])
+    assert "| harl-mpe-offpolicy | QMIX | 2 |" in stdout
     assert res["machine"]["jax_version"] == jax.__version__ and res["machine"]["backend"] == jax.default_backend()
     assert all(g["status"] in ("not measured", "n/a (configs changed by --set)") for g in res["goals"])
 

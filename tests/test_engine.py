@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from pemjax import checkpoint as ckpt
-from pemjax.algorithms import ALGOS
+from pemjax.algorithms import ACTION_SPACE, ALGOS
 from pemjax.algorithms.base import Algorithm
 from pemjax.config import load_config
 from pemjax.guard import NonFiniteError
@@ -67,7 +67,9 @@ def _cfg(**over):
 def test_the_families_satisfy_the_protocol():
     assert isinstance(Engine(_cfg(), family=Counter).algo, Algorithm)   # members present (names only)
     for algo in ALGOS:
-        assert isinstance(Engine(load_config("spread", algo, CFG)).algo, Algorithm), algo
+        cont = ACTION_SPACE.get(algo, "continuous") == "continuous"
+        cfg = load_config("spread", algo, {**CFG, "env_kwargs": {"continuous": cont}})
+        assert isinstance(Engine(cfg).algo, Algorithm), algo
 
 
 def test_make_train_runs_any_family_and_chunks_agree_with_one_chunk():

@@ -289,16 +289,13 @@ TINY = {"total_steps": 32, "num_envs": 2, "rollout_len": 8, "eval_every": 2, "ev
 def test_every_algorithm_traces_on_mamujoco():
     """A training iteration (rollout, GAE, actor and critic updates) traces for every algorithm on
     a task whose agents have different observation sizes, with per-agent shapes."""
-    from pemjax.config import ALGOS, load_config
-    from pemjax.train import Engine
+    from conftest import assert_iteration_traces
+    from pemjax.algorithms import algos_for, family_of
+    from pemjax.config import load_config
 
-    for algo in ALGOS:
-        tr = Engine(load_config("hopper_3x1", algo, TINY)).algo
-        ts = jax.eval_shape(tr.init, jax.random.PRNGKey(0))
-        ts, met = jax.eval_shape(tr.iteration, ts)
-        assert met["entropy_per_agent"].shape == (3,), algo
-        assert ts.obs.shape == (TINY["num_envs"], 3, 11), algo
-        assert met["critic_loss"].shape == (), algo
+    for algo in algos_for(True):
+        over = {**TINY, "buffer_size": 64, "replay_batch_size": 8} if family_of(algo) == "offpolicy" else TINY
+        assert_iteration_traces(load_config("hopper_3x1", algo, over), 3, 11)
 
 
 @pytest.mark.slow

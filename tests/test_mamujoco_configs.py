@@ -6,7 +6,8 @@ import importlib.util
 import pytest
 
 from envs.mamujoco.partitions import TASKS
-from pemjax.config import ALGOS, ConfigError, load_config
+from pemjax.algorithms import algos_for
+from pemjax.config import ConfigError, load_config
 
 #: validation builds the env, which needs brax; without it only the values are checked
 HAVE_BRAX = importlib.util.find_spec("brax") is not None
@@ -14,7 +15,7 @@ HAVE_BRAX = importlib.util.find_spec("brax") is not None
 
 @pytest.mark.parametrize("task", sorted(TASKS))
 def test_every_task_config_loads_for_every_algorithm(task):
-    for algo in ALGOS:
+    for algo in algos_for(True, "onpolicy"):    # HARL's on-policy MA-MuJoCo settings
         cfg = load_config(task, algo, check=HAVE_BRAX and algo in ("happo", "mappo"))  # builds are slowish
         assert cfg.env == task and cfg.algo == algo
         assert (cfg.num_envs, cfg.rollout_len, cfg.hidden, cfg.activation) == (20, 200, (128, 128, 128), "relu")

@@ -15,19 +15,17 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from conftest import production_env
+from conftest import start_cli
 from pemjax import checkpoint as ckpt
 from pemjax.atomic import atomic_write
 from pemjax.cli import main as cli_main
 from pemjax.metrics_log import MetricsLog
 
-ROOT = Path(__file__).resolve().parents[1]
 # happo: the sequential update draws a fresh agent permutation per iteration from the carried key,
 # so resuming must restore the key exactly. 6 iterations = 3 chunks of 2 (one eval block each).
 SMALL = {"num_envs": 4, "rollout_len": 10, "eval_every": 2, "eval_episodes": 2, "hidden": [16],
@@ -36,30 +34,13 @@ ARGS = ["train", "--env", "spread", "--algo", "pem_happo", "--seeds", "2", "--st
         *[f"--set={k}={json.dumps(v)}" for k, v in SMALL.items()]]
 
 
-# The CLI with a host-loop event that SIGKILLs the process at "<event>:<chunk>" (argv[1], or "" for
-# none): "metrics" = after the chunk's metrics are written, before its checkpoint; "checkpoint" =
-# right after its checkpoint.
-_KILLABLE_CLI = r"""
-import os, signal, sys
-from pemjax.cli import main
-at = sys.argv[1]
-def kill(event, chunk):
-    if f"{event}:{chunk}" == at:
-        os.kill(os.getpid(), signal.SIGKILL)
-sys.exit(main(sys.argv[2:], events=[kill]))
-"""
-
-
 def _start(out: Path, cache: Path, *extra, kill: str = "", resume: Path = None, plot: bool = False):
     """Start one training process (``.communicate()`` waits for it)."""
     # XLA at its default optimisation level (tests/conftest.py lowers it for the rest of the suite):
     # determinism and bitwise resume are promises about production runs
-    env = {**production_env(), "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(cache),
-           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
     argv = (ARGS + ["--out", str(out)] + list(extra) + ([] if plot else ["--no-plot"])
             + (["--resume", str(resume)] if resume else []))
-    return subprocess.Popen([sys.executable, "-c", _KILLABLE_CLI, kill, *argv], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+    return start_cli(argv, cache, kill=kill)
 
 
 def _wait(proc, timeout: float = 900) -> subprocess.CompletedProcess:

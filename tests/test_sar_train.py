@@ -18,8 +18,10 @@ import numpy as np
 import pytest
 
 from pemjax.algorithms.losses import happo_actor_objective
-from pemjax.config import ALGOS, load_config
-from pemjax.train import Engine
+from conftest import assert_iteration_traces
+from pemjax.algorithms import algos_for, family_of
+from pemjax.config import load_config
+from pemjax.train import Engine, make_env
 
 SAR_ENVS = ("sar", "sar_discrete")
 # tiny network and batch, 2 iterations = one evaluation block (no remainder block to compile);
@@ -31,7 +33,7 @@ TINY = {"total_steps": 32, "num_envs": 2, "rollout_len": 8, "eval_every": 2, "ev
 # ---- configuration ---------------------------------------------------------------------------
 @pytest.mark.parametrize("env", ("sar", "sar_discrete", "sar_swarm"))
 def test_every_algorithm_resolves_a_valid_config(env):
-    for algo in ALGOS:
+    for algo in algos_for(make_env(load_config(env, "happo")).continuous):
         cfg = load_config(env, algo)
         assert cfg.env == env and cfg.algo == algo
         assert cfg.pem.mode == ("scalar" if algo.startswith("pem_") else "off")
@@ -87,20 +89,18 @@ def test_every_algorithm_traces_on_sar(env):
     """The cheap path for the algorithms the runs above do not compile: a training iteration
     (rollout, GAE, actor and critic updates) traces for every algorithm, with per-agent shapes."""
     n_agents = 16 if env == "sar_swarm" else 4
-    for algo in ALGOS:
-        tr = Engine(load_config(env, algo, TINY)).algo
-        ts = jax.eval_shape(tr.init, jax.random.PRNGKey(0))
-        ts, met = jax.eval_shape(tr.iteration, ts)
-        assert met["entropy_per_agent"].shape == (n_agents,), algo
-        assert ts.obs.shape == (TINY["num_envs"], n_agents, tr.env.obs_dim), algo
-        assert met["critic_loss"].shape == (), algo
+    env_obj = make_env(load_config(env, "happo"))
+    for algo in algos_for(env_obj.continuous):
+        over = {**TINY, "buffer_size": 64, "replay_batch_size": 8} if family_of(algo) == "offpolicy" else TINY
+        assert_iteration_traces(load_config(env, algo, over), n_agents, env_obj.obs_dim)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("env", SAR_ENVS)
-@pytest.mark.parametrize("algo", ALGOS)
+@pytest.mark.parametrize("algo", algos_for(True, "onpolicy"))
 def test_cli_trains_every_algorithm_on_sar(env, algo, tmp_path, capsys):
-    """``make train ENV=sar ALGO=...`` path: the CLI, every algorithm, a tiny budget."""
+    """``make train ENV=sar ALGO=...`` path: the CLI, every on-policy algorithm, a tiny budget (the
+    off-policy family's CLI path is tested on spread in test_offpolicy.py)."""
     from pemjax.cli import main as cli_main
     over = [f"--set={k}={json.dumps(v)}" for k, v in TINY.items() if k != "total_steps"]
     rc = cli_main(["train", "--env", env, "--algo", algo, "--seeds", "2", "--steps", "32",

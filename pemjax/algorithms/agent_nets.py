@@ -1,0 +1,61 @@
+"""Per-agent networks of the off-policy family: one parameter set per agent stacked on a leading
+axis (the default), or one shared set whose input gets the agent's one-hot id appended.
+
+Inputs are padded observations ``[..., N, obs_dim]``; each agent's padding is masked away with its
+static ``obs_mask`` (heterogeneous agents), as in the on-policy family's ``ActorSet``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pemjax.networks import PlainMLP
+
+
+@dataclass(frozen=True)
+class AgentMLP:
+    module: PlainMLP
+    num_agents: int
+    obs_mask: np.ndarray   # [N, obs_dim]
+    shared: bool = False
+
+    @property
+    def input_mask(self) -> np.ndarray:
+        if not self.shared:
+            return self.obs_mask
+        return np.concatenate([self.obs_mask, np.ones((self.num_agents, self.num_agents), bool)], axis=1)
+
+    def _input(self, obs):
+        if not self.shared:
+            return obs
+        ids = jnp.broadcast_to(jnp.eye(self.num_agents, dtype=obs.dtype), obs.shape[:-1] + (self.num_agents,))
+        return jnp.concatenate([obs, ids], axis=-1)
+
+    def init(self, key):
+        dim = self.input_mask.shape[1]
+        x, m = jnp.zeros((dim,)), jnp.ones((dim,), bool)
+        if self.shared:
+            return self.module.init(key, x, m)
+        return jax.vmap(lambda k: self.module.init(k, x, m))(jax.random.split(key, self.num_agents))
+
+    def apply_all(self, params, obs):
+        """``obs [..., N, obs_dim]`` -> ``[..., N, out]``."""
+        x, mask = self._input(obs), jnp.asarray(self.input_mask)
+        if self.shared:
+            return self.module.apply(params, x, jnp.broadcast_to(mask, x.shape))
+        return jax.vmap(self.module.apply, in_axes=(0, -2, 0), out_axes=-2)(params, x, mask)
+
+    def apply_one(self, params_i, obs, agent):
+        """Agent ``agent``'s network (``params_i``: its own slice, or the shared set) on
+        ``obs [..., N, obs_dim]`` -> ``[..., out]``."""
+        x = jnp.take(self._input(obs), agent, axis=-2)
+        mask = jnp.asarray(self.input_mask)[agent]
+        return self.module.apply(params_i, x, jnp.broadcast_to(mask, x.shape))
+
+
+def polyak(target, online, tau: float):
+    """``(1 - tau) * target + tau * online`` leaf by leaf."""
+    return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)

@@ -1,0 +1,105 @@
+"""DDQN and QMIX for discrete actions: per-agent Q networks ``Q_i(o_i, .)`` (one parameter set per
+agent, or shared with the agent's one-hot id appended: ``share_q_params``), double-Q targets and
+polyak-averaged target networks, epsilon-greedy acting with a linear schedule. Only valid actions
+are ever chosen, taken a maximum over or explored: each agent's static ``action_mask`` (padded
+actions of heterogeneous agents) and, for environments that have them, the per-step legal actions.
+
+- DDQN (independent learners on the team reward): ``y_i = r + gamma (1 - terminated)
+  Q'_i(o'_i, argmax_a Q_i(o'_i, a))``; loss ``mean_i mse(Q_i(o_i, a_i), y_i)``.
+- QMIX (Rashid et al., 2018): ``Q_tot = mixer(Q_1(o_1, a_1), ..., Q_N(o_N, a_N); s)``, monotonic
+  in every ``Q_i`` (``pemjax.networks.QMixer``); ``y = r + gamma (1 - terminated) Q'_tot(s',
+  [Q'_i(o'_i, argmax_a Q_i(o'_i, a))]_i)``; loss ``mse(Q_tot, y)``. The mixer has a target too.
+
+Gradients are clipped to ``max_grad_norm`` before Adam (``actor_lr`` is the Q networks' rate).
+"""
+from __future__ import annotations
+
+from typing import Any, Dict, Optional
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from pemjax import distributions as D
+from pemjax.algorithms.agent_nets import AgentMLP, polyak
+from pemjax.networks import PlainMLP, QMixer
+
+
+class QLearning:
+    guarded = ("q_loss",)
+
+    def __init__(self, cfg, env, mix: bool):
+        self.cfg, self.mix = cfg, mix
+        self.n, self.adim = env.num_agents, env.action_dim
+        self.amask = jnp.asarray(env.action_mask)                                # [N, A] valid actions
+        self.q_net = AgentMLP(PlainMLP(tuple(cfg.hidden), self.adim, cfg.activation, cfg.layer_norm), self.n,
+                              env.obs_mask, shared=cfg.share_q_params)
+        self.mixer = QMixer(self.n, embed=cfg.mixer_embed, hyper_hidden=cfg.hypernet_hidden) if mix else None
+        self.gs_dim = env.global_state_dim
+        self.tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.actor_lr))
+
+    def init(self, key) -> Dict[str, Any]:
+        k_q, k_m = jax.random.split(key)
+        params = {"q": self.q_net.init(k_q)}
+        if self.mix:
+            params["mixer"] = self.mixer.init(k_m, jnp.zeros((self.n,)), jnp.zeros((self.gs_dim,)))
+        return {"params": params, "target": params, "opt": self.tx.init(params)}
+
+    # ---- acting --------------------------------------------------------------------------------
+    def _legal(self, avail: Optional[jax.Array]):
+        return self.amask if avail is None else jnp.logical_and(self.amask, avail)
+
+    def values(self, q_params, obs, avail=None):
+        """``[..., N, A]`` Q values, illegal actions at the masked logit (never the argmax)."""
+        return D.masked_logits(self.q_net.apply_all(q_params, obs), self._legal(avail))
+
+    def act(self, params, obs, avail=None):
+        return jnp.argmax(self.values(params["q"], obs, avail), axis=-1).astype(jnp.int32)
+
+    def epsilon(self, env_steps):
+        cfg = self.cfg
+        frac = jnp.clip(env_steps / max(cfg.epsilon_anneal_steps, 1), 0.0, 1.0)
+        return cfg.epsilon_start + frac * (cfg.epsilon_finish - cfg.epsilon_start)
+
+    def explore(self, key, ls, obs, env_steps, avail=None):
+        k_eps, k_rand = jax.random.split(key)
+        greedy = self.act(ls["params"], obs, avail)
+        legal = jnp.broadcast_to(self._legal(avail), greedy.shape + (self.adim,))
+        random = jax.random.categorical(k_rand, jnp.where(legal, 0.0, -jnp.inf), axis=-1).astype(jnp.int32)
+        explore = jax.random.uniform(k_eps, greedy.shape) < self.epsilon(env_steps)
+        return jnp.where(explore, random, greedy)
+
+    # ---- learning --------------------------------------------------------------------------------
+    def _chosen(self, q_all, actions):
+        return jnp.take_along_axis(q_all, actions[..., None].astype(jnp.int32), axis=-1)[..., 0]
+
+    def update(self, key, ls, batches):
+        del key
+        cfg = self.cfg
+        batch = jax.tree_util.tree_map(lambda v: v[0], batches)      # one batch per update
+        target = ls["target"]
+        # double Q: the online networks choose a', the target networks value it
+        a_next = jnp.argmax(self.values(ls["params"]["q"], batch["next_obs"]), axis=-1)
+        q_next = self._chosen(self.q_net.apply_all(target["q"], batch["next_obs"]), a_next)      # [B, N]
+        not_done = 1.0 - batch["terminated"]
+
+        if self.mix:
+            y = batch["reward"] + cfg.gamma * not_done * self.mixer.apply(target["mixer"], q_next, batch["next_gs"])
+        else:
+            y = batch["reward"][:, None] + cfg.gamma * not_done[:, None] * q_next
+        y = jax.lax.stop_gradient(y)
+
+        def loss(params):
+            q = self._chosen(self.q_net.apply_all(params["q"], batch["obs"]), batch["action"])   # [B, N]
+            if self.mix:
+                q = self.mixer.apply(params["mixer"], q, batch["gs"])
+            return jnp.mean(jnp.square(q - y))
+
+        l, g = jax.value_and_grad(loss)(ls["params"])
+        updates, opt = self.tx.update(g, ls["opt"], ls["params"])
+        params = optax.apply_updates(ls["params"], updates)
+        return ({"params": params, "opt": opt, "target": polyak(target, params, cfg.polyak)},
+                {"q_loss": l, "q_grad_norm": optax.tree_utils.tree_norm(g)})
+
+    def export(self, ls) -> Dict[str, Any]:
+        return {"actor": ls["params"]}

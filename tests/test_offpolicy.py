@@ -1,0 +1,322 @@
+"""The off-policy family (MATD3, HATD3, MASAC, DDQN, QMIX) against independent references: TD3 /
+SAC / double-Q targets against numpy on small batches, the target-smoothing noise's clip, polyak
+averaging, HATD3's sequential use of the updated agents' actions against a plain Python loop, QMIX's
+monotonicity and its VDN special case, the temperature's direction, the replay buffer's
+wrap-around, and the engine's guarantees (determinism, bitwise resume with a filled buffer, bad
+configs as one-line errors)."""
+import json
+import shutil
+import signal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from conftest import start_cli
+from pemjax.algorithms.agent_nets import polyak
+from pemjax.algorithms.offpolicy import OffPolicy
+from pemjax.config import ConfigError, load_config
+from pemjax.networks import QMixer
+from pemjax.runner import run_training
+from pemjax.train import make_env
+
+TINY = {"total_steps": 240, "num_envs": 4, "train_interval": 10, "buffer_size": 200, "replay_batch_size": 16,
+        "warmup_steps": 40, "hidden": [16], "eval_every": 2, "eval_episodes": 2, "checkpoint_every": 0}
+
+
+def _family(algo, **over):
+    disc = algo in ("ddqn", "qmix")
+    cfg = load_config("spread", algo, {**TINY, "env_kwargs": {"continuous": not disc}, **over})
+    return cfg, OffPolicy(cfg, make_env(cfg))
+
+
+def _np_mlp(p, x):
+    """float64 forward pass of a PlainMLP (no input mask needed: unpadded spread)."""
+    p = jax.tree_util.tree_map(lambda v: np.asarray(v, np.float64), p)["params"]
+    layers = sorted(p, key=lambda k: int(k.split("_")[1]))
+    for name in layers[:-1]:
+        x = np.maximum(x @ p[name]["kernel"] + p[name]["bias"], 0.0)
+    return x @ p[layers[-1]]["kernel"] + p[layers[-1]]["bias"]
+
+
+def _batch(fam, key, b=16):
+    """A batch shaped like the buffer's transitions, with random contents."""
+    like = fam.transition_like()
+    keys = jax.random.split(key, len(like))
+    out = {}
+    for k, (name, v) in zip(keys, like.items()):
+        if jnp.issubdtype(v.dtype, jnp.integer):
+            out[name] = jax.random.randint(k, (b,) + v.shape, 0, fam.env.action_dim)
+        elif name == "terminated":
+            out[name] = (jax.random.uniform(k, (b,)) < 0.3).astype(jnp.float32)
+        elif name == "action":
+            out[name] = jax.random.uniform(k, (b,) + v.shape)
+        else:
+            out[name] = jax.random.normal(k, (b,) + v.shape)
+    return out
+
+
+def _take(tree, i):
+    return jax.tree_util.tree_map(lambda v: v[i], tree)
+
+
+# ---- TD3 -------------------------------------------------------------------------------------------
+def test_td3_target_and_critic_loss_match_numpy():
+    cfg, fam = _family("matd3")
+    td3, ls = fam.learner, fam.learner.init(jax.random.PRNGKey(0))
+    ls = {**ls, "target_actor": jax.tree_util.tree_map(lambda v: v + 0.1, ls["actor"])}   # targets != online
+    batch, key = _batch(fam, jax.random.PRNGKey(1)), jax.random.PRNGKey(2)
+    new, loss = jax.jit(td3._critic_step)(ls, batch, key)
+    # reference: the same noise draw, then everything in numpy float64
+    eps = np.asarray(jax.random.normal(key, batch["action"].shape), np.float64)
+    b, n = batch["obs"].shape[:2]
+    scale = 0.5                                                   # spread's box [0, 1]
+    mu = np.stack([0.5 + scale * np.tanh(_np_mlp(_take(ls["target_actor"], i), np.asarray(batch["next_obs"])[:, i]))
+                   for i in range(n)], axis=1)
+    a_next = np.clip(mu + np.clip(cfg.policy_noise * scale * eps, -cfg.noise_clip * scale, cfg.noise_clip * scale), 0, 1)
+    x_next = np.concatenate([np.asarray(batch["next_gs"]), a_next.reshape(b, -1)], axis=1)
+    q_next = np.min([_np_mlp(_take(ls["target_critic"], k), x_next)[:, 0] for k in range(2)], axis=0)
+    y = np.asarray(batch["reward"]) + cfg.gamma * (1 - np.asarray(batch["terminated"])) * q_next
+    x = np.concatenate([np.asarray(batch["gs"]), np.asarray(batch["action"]).reshape(b, -1)], axis=1)
+    ref = sum(np.mean((_np_mlp(_take(ls["critic"], k), x)[:, 0] - y) ** 2) for k in range(2))
+    assert float(loss) == pytest.approx(ref, rel=1e-4)
+
+
+def test_td3_target_smoothing_noise_stays_clipped():
+    cfg, fam = _family("matd3", policy_noise=5.0, noise_clip=0.05)   # a wide noise, a narrow clip
+    td3, ls = fam.learner, fam.learner.init(jax.random.PRNGKey(0))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (256, 3, fam.env.obs_dim))
+    mu = td3.act(ls["target_actor"], obs)
+    a = jnp.clip(mu + jnp.clip(cfg.policy_noise * td3.scale * jax.random.normal(jax.random.PRNGKey(2), mu.shape),
+                               -cfg.noise_clip * td3.scale, cfg.noise_clip * td3.scale), td3.low, td3.high)
+    assert float(jnp.max(jnp.abs(a - mu))) <= cfg.noise_clip * td3.scale + 1e-6
+    assert float(jnp.min(a)) >= 0.0 and float(jnp.max(a)) <= 1.0
+
+
+def test_polyak_update():
+    t, o = {"w": jnp.array([1.0, 2.0])}, {"w": jnp.array([3.0, -2.0])}
+    np.testing.assert_allclose(np.asarray(polyak(t, o, 0.25)["w"]), [1.5, 1.0])
+
+
+def test_hatd3_actors_see_the_updated_agents_new_actions():
+    """HATD3's sequential actor step against a plain Python loop over the same agent order, each
+    agent's loss built from the already updated agents' new actions."""
+    cfg, fam = _family("hatd3", fixed_order=False)
+    td3, ls = fam.learner, fam.learner.init(jax.random.PRNGKey(0))
+    batch, key = _batch(fam, jax.random.PRNGKey(1)), jax.random.PRNGKey(5)
+    new, _ = jax.jit(td3._actor_step)(ls, batch, key)
+    order = np.asarray(jax.random.permutation(key, 3))
+    critic_one = _take(ls["critic"], 0)
+    actor, opt = ls["actor"], ls["actor_opt"]
+    actions = td3.act(actor, batch["obs"])
+    tx = optax.adam(cfg.actor_lr)
+    for agent in order:
+        p_i = _take(actor, agent)
+
+        def loss(p, agent=agent, actions=actions):
+            own = 0.5 + 0.5 * jnp.tanh(td3.actor.apply_one(p, batch["obs"], agent))
+            return -jnp.mean(td3.q(critic_one, batch["gs"], actions.at[:, agent].set(own)))
+
+        g = jax.grad(loss)(p_i)
+        upd, o_i = tx.update(g, _take(opt, agent), p_i)
+        p_i = optax.apply_updates(p_i, upd)
+        actor = jax.tree_util.tree_map(lambda v, u: v.at[agent].set(u), actor, p_i)
+        opt = jax.tree_util.tree_map(lambda v, u: v.at[agent].set(u), opt, o_i)
+        actions = actions.at[:, agent].set(0.5 + 0.5 * jnp.tanh(td3.actor.apply_one(p_i, batch["obs"], agent)))
+    for a, b in zip(jax.tree_util.tree_leaves(new["actor"]), jax.tree_util.tree_leaves(actor)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    # and MATD3's simultaneous step differs from it (it uses the batch's actions for the others)
+    _, famm = _family("matd3")
+    newm, _ = jax.jit(famm.learner._actor_step)(ls, batch, key)
+    assert not np.allclose(np.asarray(jax.tree_util.tree_leaves(newm["actor"])[0]),
+                           np.asarray(jax.tree_util.tree_leaves(new["actor"])[0]))
+
+
+# ---- SAC -------------------------------------------------------------------------------------------
+def test_sac_critic_target_matches_numpy_and_temperature_moves_the_right_way():
+    cfg, fam = _family("masac", alpha=0.3)
+    sac = fam.learner
+    ls = sac.init(jax.random.PRNGKey(0))
+    batch, key = _batch(fam, jax.random.PRNGKey(1)), jax.random.PRNGKey(2)
+    k_next, _ = jax.random.split(key)
+    a_next, lp_next = sac._sample(k_next, sac.actor.apply_all(ls["actor"], batch["next_obs"]), sac.amask)
+    # the squashed Gaussian's log-probability against numpy
+    out = np.asarray(sac.actor.apply_all(ls["actor"], batch["next_obs"]), np.float64)
+    mu, log_std = out[..., :5], np.clip(out[..., 5:], -20, 2)
+    u = mu + np.exp(log_std) * np.asarray(jax.random.normal(k_next, mu.shape), np.float64)
+    ref_lp = np.sum(-0.5 * ((u - mu) / np.exp(log_std)) ** 2 - log_std - 0.5 * np.log(2 * np.pi)
+                    - np.log(0.5 * (1 - np.tanh(u) ** 2) + 1e-6), axis=-1)
+    np.testing.assert_allclose(np.asarray(lp_next), ref_lp, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(a_next), 0.5 + 0.5 * np.tanh(u), rtol=1e-5, atol=1e-6)
+    new, met = jax.jit(sac.update)(key, ls, jax.tree_util.tree_map(lambda v: v[None], batch))
+    b = batch["obs"].shape[0]
+    x_next = np.concatenate([np.asarray(batch["next_gs"]), np.asarray(a_next).reshape(b, -1)], axis=1)
+    q_next = np.min([_np_mlp(_take(ls["target_critic"], k), x_next)[:, 0] for k in range(2)], axis=0)
+    y = np.asarray(batch["reward"]) + cfg.gamma * (1 - np.asarray(batch["terminated"])) * (
+        q_next - np.sum(0.3 * np.asarray(lp_next), axis=-1))
+    x = np.concatenate([np.asarray(batch["gs"]), np.asarray(batch["action"]).reshape(b, -1)], axis=1)
+    ref = sum(np.mean((_np_mlp(_take(ls["critic"], k), x)[:, 0] - y) ** 2) for k in range(2))
+    assert float(met["critic_loss"]) == pytest.approx(ref, rel=1e-4)
+    # temperature: with the policy's entropy above the target (-|A| = -5), alpha must fall
+    assert float(met["entropy"]) > -5.0 and np.all(np.asarray(new["log_alpha"]) < np.asarray(ls["log_alpha"]))
+
+
+# ---- DDQN / QMIX --------------------------------------------------------------------------------------
+def test_double_q_target_matches_numpy():
+    cfg, fam = _family("ddqn", share_q_params=False)
+    q = fam.learner
+    ls = q.init(jax.random.PRNGKey(0))
+    ls = {**ls, "target": jax.tree_util.tree_map(lambda v: v * 0.7, ls["params"])}
+    batch = _batch(fam, jax.random.PRNGKey(1))
+    _, met = jax.jit(q.update)(jax.random.PRNGKey(2), ls, jax.tree_util.tree_map(lambda v: v[None], batch))
+    b, n = batch["obs"].shape[:2]
+    loss = 0.0
+    for i in range(n):
+        online = _np_mlp(_take(ls["params"]["q"], i), np.asarray(batch["next_obs"])[:, i])
+        target = _np_mlp(_take(ls["target"]["q"], i), np.asarray(batch["next_obs"])[:, i])
+        a_star = np.argmax(online, axis=1)                        # the online net chooses...
+        y = np.asarray(batch["reward"]) + cfg.gamma * (1 - np.asarray(batch["terminated"])) * target[np.arange(b), a_star]
+        q_sa = _np_mlp(_take(ls["params"]["q"], i), np.asarray(batch["obs"])[:, i])[np.arange(b),
+                                                                                      np.asarray(batch["action"])[:, i]]
+        loss += np.mean((q_sa - y) ** 2) / n                      # ...the target net values it
+    assert float(met["q_loss"]) == pytest.approx(loss, rel=1e-4)
+
+
+def test_qmix_is_monotonic_and_reduces_to_vdn_with_unit_weights():
+    mixer = QMixer(num_agents=3, embed=8)
+    params = mixer.init(jax.random.PRNGKey(0), jnp.zeros((3,)), jnp.zeros((6,)))
+    q = jax.random.normal(jax.random.PRNGKey(1), (64, 3)) * 5
+    s = jax.random.normal(jax.random.PRNGKey(2), (64, 6))
+    grads = jax.vmap(jax.grad(lambda q, s: mixer.apply(params, q, s)))(q, s)
+    assert float(jnp.min(grads)) >= 0.0
+    # hypernetworks that output W1 = I (embed = N), b1 = c > |q| (elu is the identity there), w2 = 1,
+    # b2 = -N c: then Q_tot = sum_i Q_i, i.e. VDN
+    vdn = QMixer(num_agents=3, embed=3)
+    p = jax.tree_util.tree_map(jnp.zeros_like, vdn.init(jax.random.PRNGKey(0), jnp.zeros((3,)), jnp.zeros((6,))))
+    pp = jax.tree_util.tree_map(lambda x: x, p)["params"]
+    c = 100.0
+    pp["hyper_w1"]["bias"] = jnp.eye(3).reshape(-1)          # hyper_w1 output -> W1 = I
+    pp["hyper_b1"]["bias"] = jnp.full((3,), c)                # b1 = c
+    pp["hyper_w2"]["bias"] = jnp.ones((3,))                   # hyper_w2 output -> w2 = 1
+    pp["hyper_b2"]["bias"] = jnp.array([-3 * c])              # b2 = -N c
+    np.testing.assert_allclose(np.asarray(vdn.apply({"params": pp}, q, s)), np.asarray(q.sum(-1)), rtol=1e-5, atol=1e-3)
+
+
+def test_epsilon_greedy_only_picks_valid_actions_and_anneals():
+    _, fam = _family("ddqn", epsilon_anneal_steps=1000)
+    q = fam.learner
+    ls = q.init(jax.random.PRNGKey(0))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (512, 3, fam.env.obs_dim))
+    avail = jnp.zeros((512, 3, 5), bool).at[..., 1].set(True).at[..., 3].set(True)   # only 1 and 3 legal
+    a = q.explore(jax.random.PRNGKey(2), ls, obs, 0, avail=avail)
+    assert set(np.unique(np.asarray(a))) <= {1, 3} and len(np.unique(np.asarray(a))) == 2
+    assert float(q.epsilon(0)) == 1.0 and float(q.epsilon(500)) == pytest.approx(0.525)
+    assert float(q.epsilon(10 ** 6)) == pytest.approx(0.05)
+
+
+# ---- the replay buffer -----------------------------------------------------------------------------
+def test_buffer_wraps_around_and_samples_only_filled_slots():
+    import flashbax as fbx
+    buf = fbx.make_item_buffer(max_length=8, min_length=2, sample_batch_size=8, add_batches=True)
+    draw = lambda st, seed: np.concatenate([np.asarray(buf.sample(st, k).experience["x"])
+                                            for k in jax.random.split(jax.random.PRNGKey(seed), 64)])
+    st = buf.init({"x": jnp.zeros(())})
+    st = buf.add(st, {"x": jnp.array([1.0, 2.0, 3.0])})
+    assert set(np.unique(draw(st, 0))) == {1.0, 2.0, 3.0}      # never the empty slots
+    for k in range(4):
+        st = buf.add(st, {"x": jnp.array([10.0, 11.0, 12.0]) + 10 * k})
+    got = set(np.unique(draw(st, 1)).tolist())
+    assert got == {21.0, 22.0, 30.0, 31.0, 32.0, 40.0, 41.0, 42.0}   # the newest 8 of 15: the oldest were overwritten
+
+
+# ---- through the engine ----------------------------------------------------------------------------
+@pytest.mark.parametrize("algo", ["matd3", "hatd3", "masac", "ddqn", "qmix"])
+def test_every_off_policy_algorithm_trains_deterministically(algo):
+    cfg, _ = _family(algo)
+    from pemjax.train import make_train
+    train = jax.jit(jax.vmap(make_train(cfg)))
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    out, again = train(keys), train(keys)
+    for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(again)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    met = jax.device_get(out["metrics"])
+    assert cfg.num_iterations == 6 and met["env_steps"][0, -1] == 240
+    np.testing.assert_array_equal(met["updating"][0], [0, 1, 1, 1, 1, 1])   # warm-up: the first 40 steps
+    for k in fam_losses(algo):
+        assert np.all(np.isfinite(met[k])) and np.all(met[k][:, 0] == 0) and np.any(met[k][:, 1:] != 0), k
+    assert np.all(np.isfinite(np.asarray(out["eval"]["eval_return"])))
+
+
+def fam_losses(algo):
+    return {"matd3": ("critic_loss", "actor_loss"), "hatd3": ("critic_loss", "actor_loss"),
+            "masac": ("critic_loss", "actor_loss", "alpha_loss"), "ddqn": ("q_loss",), "qmix": ("q_loss",)}[algo]
+
+
+def test_resume_with_a_filled_buffer_is_bitwise(tmp_path):
+    cfg = load_config("spread", "hatd3", {**TINY, "seeds": 2, "total_steps": 480, "checkpoint_every": 4})
+    res = run_training(cfg, out_root=tmp_path / "runs", progress=False, plot=False)
+    run = res["run_dir"]
+    assert float(np.asarray(res["output"]["state"].buffer.current_index)[0]) > 0
+    again = tmp_path / "again"
+    shutil.copytree(run, again)
+    last = max(int(p.name) for p in (again / "checkpoints").iterdir() if p.is_dir())
+    shutil.rmtree(again / "checkpoints" / str(last))
+    (again / "checkpoints" / f"{last}.manifest.json").unlink()
+    res2 = run_training(cfg, progress=False, plot=False, resume=again)
+    assert res2["summary"]["resumed_from_iteration"] == 8
+    assert (again / "params.msgpack").read_bytes() == (run / "params.msgpack").read_bytes()
+    assert (again / "metrics.jsonl").read_bytes() == (run / "metrics.jsonl").read_bytes()
+    rows = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+    assert max(r["buffer_fill"] for r in rows) == 1.0       # the 200-slot buffer filled up and wrapped
+
+
+def test_sigkilled_with_a_filled_buffer_and_resumed_is_bitwise(tmp_path):
+    """A real SIGKILL (own process, XLA's production settings) after chunk 3's metrics, before its
+    checkpoint, then resume: params and metrics byte-identical to an uninterrupted run; the buffer
+    had wrapped by then (200 slots, 40 transitions per iteration)."""
+    over = {**TINY, "checkpoint_every": 2}
+    over.pop("total_steps")
+    argv = ["train", "--env", "spread", "--algo", "hatd3", "--seeds", "2", "--steps", "480", "--no-progress",
+            "--no-plot", *[f"--set={k}={json.dumps(v)}" for k, v in over.items()]]
+    cache = tmp_path / "cache"
+    done = {}
+    for name, kill in (("a", ""), ("k", "metrics:3")):
+        out, err = (p := start_cli(argv + ["--out", tmp_path / name], cache, kill=kill)).communicate(timeout=900)
+        assert p.returncode == (-signal.SIGKILL if kill else 0), err[-3000:]
+        (done[name],) = [d for d in (tmp_path / name).iterdir() if d.is_dir()]
+    k = done["k"]
+    killed_at = sorted({json.loads(l)["iteration"] for l in (k / "metrics.jsonl").read_text().splitlines()})
+    assert killed_at == [1, 2, 3, 4, 5, 6] and not (k / "params.msgpack").exists()
+    out, err = (p := start_cli(argv + ["--resume", k], cache)).communicate(timeout=900)
+    assert p.returncode == 0 and "resumed at iteration 4" in out, err[-3000:]
+    a = done["a"]
+    assert (a / "params.msgpack").read_bytes() == (k / "params.msgpack").read_bytes()
+    assert (a / "metrics.jsonl").read_bytes() == (k / "metrics.jsonl").read_bytes()
+    rows = [json.loads(l) for l in (a / "metrics.jsonl").read_text().splitlines()]
+    assert [r["buffer_fill"] for r in rows if r["seed"] == 0][4:] == [1.0] * 8
+
+
+@pytest.mark.parametrize("over,needle", [
+    ({"algo": "matd3", "env_kwargs": {"continuous": False}}, "needs continuous actions"),
+    ({"algo": "qmix"}, "needs discrete actions"),
+    ({"algo": "matd3", "replay_batch_size": 500}, "must not exceed buffer_size"),
+    ({"algo": "matd3", "policy_freq": 3}, "must divide update_per_train x train_interval"),
+    ({"algo": "matd3", "buffer_size": 0}, "positive"),
+    ({"algo": "ddqn", "env_kwargs": {"continuous": False}, "epsilon_finish": 1.5}, "[0, 1]"),
+    ({"algo": "matd3", "pem": {"mode": "scalar"}}, "no PEM variant"),
+])
+def test_bad_off_policy_configs_are_one_line_errors(over, needle):
+    algo = over.pop("algo")
+    with pytest.raises(ConfigError) as e:
+        load_config("spread", algo, {**TINY, **over})
+    assert needle in str(e.value) and "\n" not in str(e.value)
+
+
+def test_a_buffer_that_does_not_fit_in_memory_is_refused(tmp_path, capsys):
+    from pemjax.cli import main as cli_main
+    rc = cli_main(["train", "--env", "spread", "--algo", "matd3", "--seeds", "64", "--set", "buffer_size=100000000",
+                   "--out", str(tmp_path / "x"), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and "GiB are available" in err[-1] and not (tmp_path / "x").exists()
