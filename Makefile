@@ -16,7 +16,7 @@ SEEDS ?= 4
 STEPS ?=
 TRAIN_ARGS ?=
 
-.PHONY: setup setup-brax setup-pz122 test test-slow train resume bench-env bench-mamujoco bench-train render clean help
+.PHONY: setup setup-brax setup-pz122 test test-slow train resume bench-env bench-mamujoco bench-train bench-sweep render clean help
 
 help:
 	@echo "make train ENV=spread [ALGO=pem_happo SEEDS=4 STEPS=2000000]   train (creates .venv)"
@@ -25,6 +25,7 @@ help:
 	@echo "make test-slow                                                  slow learning / parity tests"
 	@echo "make resume RUN=runs/<time>_<env>_<algo>                       continue a killed run"
 	@echo "make bench-env | bench-train | bench-mamujoco                   throughput benchmarks"
+	@echo "make bench-sweep                                                a vmapped beta sweep vs separate runs"
 	@echo "make setup                                                      install .venv only"
 
 $(STAMP): pyproject.toml
@@ -83,6 +84,9 @@ bench-mamujoco: $(BRAX_STAMP)
 
 bench-train: $(STAMP) $(PEERS)/.installed
 	$(PEER_ENV) $(PY) benchmarks/bench_train.py $(BENCH_ARGS)
+
+bench-sweep: $(STAMP)
+	$(PY) benchmarks/bench_sweep.py $(BENCH_ARGS)
 
 clean:
 	rm -rf $(VENV) $(PEERS) $(PZ122) build *.egg-info

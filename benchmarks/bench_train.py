@@ -525,13 +525,11 @@ def main(argv=None) -> int:
 
     off: List[Dict[str, Any]] = []
     for algo in a.offpolicy_algos:
-        prev = None
         for seeds in sorted(a.offpolicy_seeds):
-            est = prev["sec_per_iter"] * seeds / prev["seeds"] if prev else None
-            r = measure_throughput(OFFPOLICY_CONFIG, algo, seeds, iters_per_call(est, a.min_seconds), a.min_seconds,
-                                   a.overrides)
+            # always 10 iterations per call: a call starts by zero-filling the buffers (buffer_size
+            # transitions per seed, part of init), which a shorter call would not amortise
+            r = measure_throughput(OFFPOLICY_CONFIG, algo, seeds, 10, a.min_seconds, a.overrides)
             off.append(r)
-            prev = r
             print(f"  {OFFPOLICY_CONFIG}{tag} {ALGO_LABEL[algo]} x{seeds}: {fmt_rate(r['steps_per_s'])} env-steps/s, "
                   f"{fmt_rate(r['updates_per_s'])} updates/s (compile {r['compile_s']:.1f} s, {r['calls']} calls x "
                   f"{r['iters_per_call']} it)", flush=True)

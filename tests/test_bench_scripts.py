@@ -30,6 +30,10 @@ def _load(rel: str):
     ("benchmarks/bench_train.py", ["--ttt-cap", "1.5"], "whole number"),
     ("benchmarks/bench_train.py", ["--offpolicy-algos", "matd3,happo"], "unknown 'happo'"),
     ("benchmarks/bench_train.py", ["--offpolicy-seeds", "x"], "positive integers"),
+    ("benchmarks/bench_sweep.py", ["--key", "hidden"], "hidden"),
+    ("benchmarks/bench_sweep.py", ["--values", "0.9"], "at least two"),
+    ("benchmarks/bench_sweep.py", ["--values", "a,b"], "comma-separated numbers"),
+    ("benchmarks/bench_sweep.py", ["--steps", "0"], ">= 1"),
     ("experiments/learning_check.py", ["--envs", "spread,moon"], "unknown 'moon'"),
     ("experiments/learning_check.py", ["--algos", "ppo"], "unknown 'ppo'"),
     ("experiments/learning_check.py", ["--steps", "0"], ">= 1"),
@@ -62,7 +66,8 @@ def _load(rel: str):
 def test_bad_arguments_are_one_line_errors(script, argv, needle, capsys):
     mod = _load(script)
     with pytest.raises(SystemExit) as exc:
-        uses_main = (script.startswith("benchmarks/") and "train" not in script) or "entropy_noise" in script
+        uses_main = (script.startswith("benchmarks/") and "train" not in script and "sweep" not in script
+                     or "entropy_noise" in script)
         (mod.main if uses_main else mod.parse_args)(argv)
     assert exc.value.code == 2
     err = capsys.readouterr().err
@@ -126,6 +131,18 @@ def test_bench_train_tiny_run(tmp_path, capsys):
     assert "| harl-mpe-offpolicy | QMIX | 2 |" in stdout
     assert res["machine"]["jax_version"] == jax.__version__ and res["machine"]["backend"] == jax.default_backend()
     assert all(g["status"] in ("not measured", "n/a (configs changed by --set)") for g in res["goals"])
+
+
+def test_bench_sweep_tiny_run(tmp_path, capsys):
+    out = tmp_path / "sweep.json"
+    tiny = {"num_envs": 2, "rollout_len": 8, "hidden": [8], "eval_episodes": 2, "eval_every": 2}
+    assert _load("benchmarks/bench_sweep.py").main(["--values", "0,0.9", "--seeds", "2", "--steps", "32",
+                                                     "--out", str(out)], overrides=tiny) == 0
+    res = json.loads(out.read_text())
+    assert (res["runs"], res["sweep"]["compiles"], res["separate"]["compiles"]) == (4, 1, 2)
+    assert res["max_abs_final_diff"] < 1e-3          # the sweep trains the same runs as the separate calls
+    assert res["sweep"]["total_s"] == pytest.approx(res["sweep"]["compile_s"] + res["sweep"]["run_s"])
+    assert "| sweep | 1 |" in capsys.readouterr().out
 
 
 def test_learning_check_tiny_run(tmp_path, monkeypatch, capsys):

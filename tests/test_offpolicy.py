@@ -20,7 +20,7 @@ from pemjax.algorithms.offpolicy import OffPolicy
 from pemjax.config import ConfigError, load_config
 from pemjax.networks import QMixer
 from pemjax.runner import run_training
-from pemjax.train import make_env
+from pemjax.train import make_env, make_train
 
 TINY = {"total_steps": 240, "num_envs": 4, "train_interval": 10, "buffer_size": 200, "replay_batch_size": 16,
         "warmup_steps": 40, "hidden": [16], "eval_every": 2, "eval_episodes": 2, "checkpoint_every": 0}
@@ -88,11 +88,36 @@ def test_td3_target_smoothing_noise_stays_clipped():
     cfg, fam = _family("matd3", policy_noise=5.0, noise_clip=0.05)   # a wide noise, a narrow clip
     td3, ls = fam.learner, fam.learner.init(jax.random.PRNGKey(0))
     obs = jax.random.normal(jax.random.PRNGKey(1), (256, 3, fam.env.obs_dim))
-    mu = td3.act(ls["target_actor"], obs)
-    a = jnp.clip(mu + jnp.clip(cfg.policy_noise * td3.scale * jax.random.normal(jax.random.PRNGKey(2), mu.shape),
-                               -cfg.noise_clip * td3.scale, cfg.noise_clip * td3.scale), td3.low, td3.high)
-    assert float(jnp.max(jnp.abs(a - mu))) <= cfg.noise_clip * td3.scale + 1e-6
-    assert float(jnp.min(a)) >= 0.0 and float(jnp.max(a)) <= 1.0
+    mu = np.asarray(td3.act(ls["target_actor"], obs))
+    a = np.asarray(td3.target_actions(ls["target_actor"], obs, jax.random.PRNGKey(2)))
+    moved = np.abs(a - mu)
+    assert moved.max() <= cfg.noise_clip * td3.scale + 1e-6             # never beyond the clip...
+    inside = (mu > 0.05) & (mu < 0.95)                                  # ...and at it where the box allows
+    assert np.mean(np.isclose(moved[inside], cfg.noise_clip * td3.scale, atol=1e-6)) > 0.9
+    assert a.min() >= 0.0 and a.max() <= 1.0
+
+
+def test_td3_critic_target_follows_every_critic_step_and_actor_target_every_actor_step():
+    """HARL's schedule: with policy_freq 2, one update group = two critic steps, each followed by
+    the critic target's polyak step, then one actor step and the actor target's polyak step."""
+    cfg, fam = _family("matd3", polyak=0.3)
+    td3, ls = fam.learner, fam.learner.init(jax.random.PRNGKey(0))
+    batches = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[_batch(fam, jax.random.PRNGKey(i)) for i in (1, 2)])
+    key = jax.random.PRNGKey(3)
+    new, _ = jax.jit(td3.update)(key, ls, batches)
+    keys = jax.random.split(key, 3)
+    ref = ls
+    for j in range(2):
+        ref, _ = td3._critic_step(ref, _take(batches, j), keys[j])
+        ref = {**ref, "target_critic": polyak(ref["target_critic"], ref["critic"], 0.3)}
+    ref, _ = td3._actor_step(ref, _take(batches, 1), keys[2])
+    ref = {**ref, "target_actor": polyak(ref["target_actor"], ref["actor"], 0.3)}
+    for name in ("critic", "target_critic", "actor", "target_actor"):
+        for x, y in zip(jax.tree_util.tree_leaves(new[name]), jax.tree_util.tree_leaves(ref[name])):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6, err_msg=name)
+    # and the targets really moved (not left at their start)
+    assert not np.allclose(np.asarray(jax.tree_util.tree_leaves(new["target_critic"])[0]),
+                           np.asarray(jax.tree_util.tree_leaves(ls["target_critic"])[0]))
 
 
 def test_polyak_update():
@@ -235,7 +260,6 @@ def test_buffer_wraps_around_and_samples_only_filled_slots():
 @pytest.mark.parametrize("algo", ["matd3", "hatd3", "masac", "ddqn", "qmix"])
 def test_every_off_policy_algorithm_trains_deterministically(algo):
     cfg, _ = _family(algo)
-    from pemjax.train import make_train
     train = jax.jit(jax.vmap(make_train(cfg)))
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     out, again = train(keys), train(keys)
@@ -252,6 +276,22 @@ def test_every_off_policy_algorithm_trains_deterministically(algo):
 def fam_losses(algo):
     return {"matd3": ("critic_loss", "actor_loss"), "hatd3": ("critic_loss", "actor_loss"),
             "masac": ("critic_loss", "actor_loss", "alpha_loss"), "ddqn": ("q_loss",), "qmix": ("q_loss",)}[algo]
+
+
+def test_an_off_policy_sweep_point_equals_a_separate_run_with_that_value():
+    """MATD3 with polyak and policy_noise swept (traced) against separate runs with the values baked in."""
+    cfg, _ = _family("matd3", sweep={"polyak": [0.005, 0.5], "policy_noise": [0.0, 0.2]})
+    train = make_train(cfg)
+    n = len(cfg.sweep_points())
+    out = jax.jit(jax.vmap(train))(jnp.tile(jax.random.PRNGKey(0)[None], (n, 1)), jnp.zeros(n, jnp.int32),
+                                   train.engine.hparams())
+    for p, point in enumerate(cfg.sweep_points()):
+        alone = jax.jit(make_train(cfg.at_point(point)))(jax.random.PRNGKey(0))
+        for k, v in alone["metrics"].items():
+            np.testing.assert_allclose(np.asarray(out["metrics"][k])[p], np.asarray(v), rtol=1e-4, atol=1e-5,
+                                       err_msg=f"{point} {k}")
+    losses = np.asarray(out["metrics"]["critic_loss"])[:, -1]
+    assert len(set(losses.tolist())) == n                     # every point trained differently
 
 
 def test_resume_with_a_filled_buffer_is_bitwise(tmp_path):
@@ -296,6 +336,32 @@ def test_sigkilled_with_a_filled_buffer_and_resumed_is_bitwise(tmp_path):
     assert (a / "metrics.jsonl").read_bytes() == (k / "metrics.jsonl").read_bytes()
     rows = [json.loads(l) for l in (a / "metrics.jsonl").read_text().splitlines()]
     assert [r["buffer_fill"] for r in rows if r["seed"] == 0][4:] == [1.0] * 8
+
+
+def test_nan_guard_stops_an_off_policy_run_with_the_last_good_checkpoint(tmp_path, capsys):
+    """A ``wrap_step`` makes seed 1's critics NaN just before iteration 5: the guard names the
+    critic loss at iteration 5, seed 1; the checkpoints up to iteration 4 stay and nothing final is written."""
+    from pemjax import checkpoint as ckpt
+    from pemjax.cli import main as cli_main
+
+    def wrap(step):
+        def poisoned(state, seed_index):
+            hit = jnp.logical_and(state.iteration + 1 == 5, seed_index == 1)
+            ls = dict(state.learner)
+            ls["critic"] = jax.tree_util.tree_map(lambda p: jnp.where(hit, jnp.nan, p), ls["critic"])
+            return step(state.replace(learner=ls), seed_index)
+        return poisoned
+
+    over = {**TINY, "checkpoint_every": 2}
+    over.pop("total_steps")
+    rc = cli_main(["train", "--env", "spread", "--algo", "matd3", "--seeds", "2", "--steps", "240", "--no-progress",
+                   "--no-plot", "--out", str(tmp_path), *[f"--set={k}={json.dumps(v)}" for k, v in over.items()]],
+                  wrap_step=wrap)
+    err = capsys.readouterr().err.strip()
+    assert rc == 3 and len(err.splitlines()) == 1 and "non-finite critic_loss at iteration 5, seed 1" in err, err
+    (run,) = list(tmp_path.iterdir())
+    assert ckpt.valid_iterations(run / "checkpoints") == [2, 4]     # the newest two kept
+    assert not (run / "summary.json").exists() and not (run / "params.msgpack").exists()
 
 
 @pytest.mark.parametrize("over,needle", [

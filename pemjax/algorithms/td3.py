@@ -73,12 +73,19 @@ class TD3:
         x = jnp.concatenate([gs, actions.reshape(actions.shape[:-2] + (-1,))], axis=-1)
         return self.critic.apply(critic_one, x)[..., 0]
 
-    def _critic_step(self, ls, batch, key):
+    def target_actions(self, target_actor, next_obs, key):
+        """Target-policy smoothing: the target actors' actions plus Gaussian noise of
+        ``policy_noise`` (in units of the action box's half-width), clipped at ``noise_clip``,
+        the sum clipped to the box."""
         cfg = self.cfg
-        a_next = self.act(ls["target_actor"], batch["next_obs"])
+        a_next = self.act(target_actor, next_obs)
         noise = jnp.clip(cfg.policy_noise * self.scale * jax.random.normal(key, a_next.shape),
                          -cfg.noise_clip * self.scale, cfg.noise_clip * self.scale)
-        a_next = jnp.clip(a_next + noise, self.low, self.high) * self.amask
+        return jnp.clip(a_next + noise, self.low, self.high) * self.amask
+
+    def _critic_step(self, ls, batch, key):
+        cfg = self.cfg
+        a_next = self.target_actions(ls["target_actor"], batch["next_obs"], key)
         q_next = jax.vmap(self.q, in_axes=(0, None, None))(ls["target_critic"], batch["next_gs"], a_next)
         y = batch["reward"] + cfg.gamma * (1.0 - batch["terminated"]) * jnp.min(q_next, axis=0)
         y = jax.lax.stop_gradient(y)
@@ -131,16 +138,17 @@ class TD3:
         """One update group on ``batches`` (``[policy_freq, B, ...]``)."""
         keys = jax.random.split(key, self.cfg.policy_freq + 1)
 
-        def critic_body(ls, xs):
+        tau = self.cfg.polyak
+
+        def critic_body(ls, xs):   # HARL: the critic's target follows after every critic step
             batch, k = xs
-            return self._critic_step(ls, batch, k)
+            ls, loss = self._critic_step(ls, batch, k)
+            return {**ls, "target_critic": polyak(ls["target_critic"], ls["critic"], tau)}, loss
 
         ls, critic_losses = jax.lax.scan(critic_body, ls, (batches, keys[:-1]))
         last = jax.tree_util.tree_map(lambda v: v[-1], batches)
-        ls, actor_loss = self._actor_step(ls, last, keys[-1])
-        tau = self.cfg.polyak
-        ls = {**ls, "target_actor": polyak(ls["target_actor"], ls["actor"], tau),
-              "target_critic": polyak(ls["target_critic"], ls["critic"], tau)}
+        ls, actor_loss = self._actor_step(ls, last, keys[-1])   # the actors' targets only after theirs
+        ls = {**ls, "target_actor": polyak(ls["target_actor"], ls["actor"], tau)}
         return ls, {"critic_loss": jnp.mean(critic_losses), "actor_loss": actor_loss}
 
     def export(self, ls) -> Dict[str, Any]:
