@@ -293,7 +293,8 @@ def test_every_algorithm_traces_on_mamujoco():
     from pemjax.algorithms import algos_for, family_of
     from pemjax.config import load_config
 
-    for algo in algos_for(True):
+    # tracing a brax step is slow: every on-policy algorithm, and one per off-policy learner kind
+    for algo in (*algos_for(True, "onpolicy"), "hatd3", "masac"):
         over = {**TINY, "buffer_size": 64, "replay_batch_size": 8} if family_of(algo) == "offpolicy" else TINY
         assert_iteration_traces(load_config("hopper_3x1", algo, over), 3, 11)
 
