@@ -197,3 +197,10 @@ class QMixer(nn.Module):
         w2 = jnp.abs(nn.Dense(e, name="hyper_w2")(h2))
         b2 = nn.Dense(1, name="hyper_b2")(nn.relu(nn.Dense(e, name="hyper_b2_hidden")(state)))[..., 0]
         return jnp.sum(hidden * w2, axis=-1) + b2
+
+
+def with_agent_ids(obs, num_agents: int):
+    """``obs [..., N, D]`` with each agent's one-hot id appended: ``[..., N, D + N]`` (the input of a
+    network shared by all agents)."""
+    ids = jnp.broadcast_to(jnp.eye(num_agents, dtype=obs.dtype), obs.shape[:-1] + (num_agents,))
+    return jnp.concatenate([obs, ids], axis=-1)

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pemjax.networks import Critic, Policy
+from pemjax.networks import Critic, Policy, with_agent_ids
 
 
 @dataclass(frozen=True)
@@ -40,10 +40,7 @@ class ActorSet:
 
     def actor_input(self, obs):
         """``obs [..., N, obs_dim]`` -> network input ``[..., N, input_dim]``."""
-        if not self.shared:
-            return obs
-        ids = jnp.broadcast_to(jnp.eye(self.num_agents, dtype=obs.dtype), obs.shape[:-1] + (self.num_agents,))
-        return jnp.concatenate([obs, ids], axis=-1)
+        return with_agent_ids(obs, self.num_agents) if self.shared else obs
 
     def init(self, key):
         if self.shared:

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pemjax.networks import PlainMLP
+from pemjax.networks import PlainMLP, with_agent_ids
 
 
 @dataclass(frozen=True)
@@ -29,10 +29,7 @@ class AgentMLP:
         return np.concatenate([self.obs_mask, np.ones((self.num_agents, self.num_agents), bool)], axis=1)
 
     def _input(self, obs):
-        if not self.shared:
-            return obs
-        ids = jnp.broadcast_to(jnp.eye(self.num_agents, dtype=obs.dtype), obs.shape[:-1] + (self.num_agents,))
-        return jnp.concatenate([obs, ids], axis=-1)
+        return with_agent_ids(obs, self.num_agents) if self.shared else obs
 
     def init(self, key):
         dim = self.input_mask.shape[1]
