@@ -58,6 +58,23 @@ def start_cli(argv, cache: Path, kill: str = "") -> subprocess.Popen:
                             stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
 
 
+def heterogeneous_actor_set(continuous: bool, shared: bool, hidden=(16,)):
+    """``(policy, actors)``: 3 agents, 6 observation entries and 4 action dimensions, agent 2 seeing
+    only its first 4 entries and agent 1 without its last action: the small masked actor set the
+    update tests share."""
+    import numpy as np
+    from pemjax.networks import Actor, Policy
+    from pemjax.rollout import ActorSet
+
+    n, obs_dim, act_dim = 3, 6, 4
+    obs_mask = np.ones((n, obs_dim), bool)
+    obs_mask[2, 4:] = False                       # a heterogeneous agent
+    act_mask = np.ones((n, act_dim), bool)
+    act_mask[1, 3] = False
+    policy = Policy(Actor(act_dim, continuous, hidden=tuple(hidden)), continuous)
+    return policy, ActorSet(policy, n, shared=shared, obs_mask=obs_mask, action_mask=act_mask)
+
+
 def assert_iteration_traces(cfg, n_agents: int, obs_dim: int) -> None:
     """One training iteration of ``cfg`` traces (``jax.eval_shape``: nothing compiles) with the shapes
     its family promises: per-agent entropies and a critic loss (on-policy), or the off-policy

@@ -7,11 +7,11 @@ import numpy as np
 import optax
 import pytest
 
+from conftest import heterogeneous_actor_set
 from pemjax import distributions as D
 from pemjax.algorithms import ActorUpdate, critic_loss, haa2c_actor_objective, happo_actor_objective
 from pemjax.config import load_config
-from pemjax.networks import Actor, Policy
-from pemjax.rollout import ActorSet, gae
+from pemjax.rollout import gae
 
 
 def test_happo_objective_matches_loop():
@@ -93,13 +93,7 @@ def test_padding_changes_nothing_in_distributions():
 def _tiny_actor_update(algo="happo", epochs=1, minibatches=1, continuous=True):
     cfg = load_config("spread", algo, {"ppo_epoch": epochs, "num_minibatch": minibatches, "hidden": [16],
                                        "num_envs": 2, "rollout_len": 8})
-    n, obs_dim, act_dim = 3, 6, 4
-    obs_mask = np.ones((n, obs_dim), bool)
-    obs_mask[2, 4:] = False                       # a heterogeneous agent
-    act_mask = np.ones((n, act_dim), bool)
-    act_mask[1, 3] = False
-    policy = Policy(Actor(act_dim, continuous, hidden=(16,)), continuous)
-    actors = ActorSet(policy, n, shared=not cfg.sequential, obs_mask=obs_mask, action_mask=act_mask)
+    policy, actors = heterogeneous_actor_set(continuous, shared=not cfg.sequential)
     tx = optax.chain(optax.clip_by_global_norm(10.0), optax.adam(1e-2, eps=1e-5))
     return cfg, ActorUpdate.from_config(cfg, actors, tx), actors, policy, tx
 

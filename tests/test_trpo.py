@@ -11,7 +11,7 @@ from jax.flatten_util import ravel_pytree
 from pemjax.algorithms.trpo import TrustRegionUpdate, conjugate_gradient, fisher_vector_product, trust_region_step
 from pemjax.config import ConfigError, load_config
 from pemjax.networks import Actor, Policy
-from pemjax.rollout import ActorSet
+from conftest import heterogeneous_actor_set
 
 STEP = dict(damping=0.1, cg_iters=10, cg_residual_tol=1e-10, ls_step=10, backtrack_coeff=0.8, accept_ratio=0.5)
 
@@ -74,15 +74,10 @@ def test_a_step_that_cannot_improve_is_rejected_and_leaves_the_parameters_bitwis
 def _update_inputs(continuous, algo="pem_hatrpo", b=64):
     cfg = load_config("spread", algo, {"hidden": [16], "num_envs": 2, "rollout_len": 8,
                                               "env_kwargs": {"continuous": continuous}})
-    n, obs_dim, act_dim = 3, 6, 4
-    obs_mask = np.ones((n, obs_dim), bool)
-    obs_mask[2, 4:] = False                       # a heterogeneous agent
-    act_mask = np.ones((n, act_dim), bool)
-    act_mask[1, 3] = False
-    policy = Policy(Actor(act_dim, continuous, hidden=(16,)), continuous)
-    actors = ActorSet(policy, n, shared=False, obs_mask=obs_mask, action_mask=act_mask)
+    policy, actors = heterogeneous_actor_set(continuous, shared=False)
+    obs_mask, act_mask = actors.obs_mask, actors.action_mask
     params = actors.init(jax.random.PRNGKey(0))
-    obs = jax.random.normal(jax.random.PRNGKey(1), (b, n, obs_dim)) * jnp.asarray(obs_mask)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (b,) + obs_mask.shape) * jnp.asarray(obs_mask)
     out, std = actors.apply_all(params, obs)
     actions = policy.sample(jax.random.PRNGKey(2), out, std, jnp.asarray(act_mask))
     logp = policy.log_prob(actions, out, std, jnp.asarray(act_mask))
