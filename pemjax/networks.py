@@ -199,6 +199,14 @@ class QMixer(nn.Module):
         return jnp.sum(hidden * w2, axis=-1) + b2
 
 
+def agent_input_mask(obs_mask: np.ndarray, shared: bool) -> np.ndarray:
+    """The real entries of each agent's network input ``[N, in_dim]``: its ``obs_mask``, plus the
+    one-hot id entries (all real) when the network is shared (see ``with_agent_ids``)."""
+    if not shared:
+        return obs_mask
+    return np.concatenate([obs_mask, np.ones((obs_mask.shape[0], obs_mask.shape[0]), bool)], axis=1)
+
+
 def with_agent_ids(obs, num_agents: int):
     """``obs [..., N, D]`` with each agent's one-hot id appended: ``[..., N, D + N]`` (the input of a
     network shared by all agents)."""

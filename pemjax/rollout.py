@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pemjax.networks import Critic, Policy, with_agent_ids
+from pemjax.networks import Critic, Policy, agent_input_mask, with_agent_ids
 
 
 @dataclass(frozen=True)
@@ -30,9 +30,7 @@ class ActorSet:
 
     @property
     def input_mask(self) -> np.ndarray:
-        if not self.shared:
-            return self.obs_mask
-        return np.concatenate([self.obs_mask, np.ones((self.num_agents, self.num_agents), bool)], axis=1)
+        return agent_input_mask(self.obs_mask, self.shared)
 
     @property
     def input_dim(self) -> int:

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pemjax.networks import PlainMLP, with_agent_ids
+from pemjax.networks import PlainMLP, agent_input_mask, with_agent_ids
 
 
 @dataclass(frozen=True)
@@ -24,9 +24,7 @@ class AgentMLP:
 
     @property
     def input_mask(self) -> np.ndarray:
-        if not self.shared:
-            return self.obs_mask
-        return np.concatenate([self.obs_mask, np.ones((self.num_agents, self.num_agents), bool)], axis=1)
+        return agent_input_mask(self.obs_mask, self.shared)
 
     def _input(self, obs):
         return with_agent_ids(obs, self.num_agents) if self.shared else obs
