@@ -54,3 +54,39 @@ class AgentMLP:
 def polyak(target, online, tau: float):
     """``(1 - tau) * target + tau * online`` leaf by leaf."""
     return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
+
+
+class ContinuousActorCritic:
+    """What the continuous learners (TD3, SAC) share: per-agent actors with ``heads x action_dim``
+    outputs, the action box (``mid +- scale``), and twin centralized critics ``Q_k(s, a_1..a_N)``
+    on the global state and the joint action."""
+
+    def __init__(self, cfg, env, heads: int = 1):
+        self.cfg = cfg
+        self.n, self.adim = env.num_agents, env.action_dim
+        self.amask = jnp.asarray(env.action_mask, jnp.float32)                 # [N, A]
+        self.low, self.high = float(env.action_low), float(env.action_high)
+        self.scale, self.mid = (self.high - self.low) / 2.0, (self.high + self.low) / 2.0
+        hidden = tuple(cfg.hidden)
+        self.actor = AgentMLP(PlainMLP(hidden, heads * self.adim, cfg.activation, cfg.layer_norm), self.n,
+                              env.obs_mask)
+        self.critic = PlainMLP(hidden, 1, cfg.activation)
+        self.critic_in = env.global_state_dim + self.n * self.adim
+
+    def squash(self, u, amask):
+        """``mid + scale * tanh(u)`` in the action box, zero in padded dimensions (``amask``)."""
+        return (self.mid + self.scale * jnp.tanh(u)) * amask
+
+    def init_critics(self, key):
+        """Twin critics: parameters stacked on a leading axis of 2."""
+        x = jnp.zeros((self.critic_in,))
+        return jax.vmap(lambda k: self.critic.init(k, x))(jax.random.split(key, 2))
+
+    def q(self, critic_one, gs, actions):
+        """One critic on the global state ``[B, G]`` and the joint action ``[B, N, A]`` -> ``[B]``."""
+        x = jnp.concatenate([gs, actions.reshape(actions.shape[:-2] + (-1,))], axis=-1)
+        return self.critic.apply(critic_one, x)[..., 0]
+
+    def twin_q(self, critics, gs, actions):
+        """Both critics -> ``[2, B]``."""
+        return jax.vmap(self.q, in_axes=(0, None, None))(critics, gs, actions)

@@ -25,25 +25,16 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from pemjax.algorithms.agent_nets import AgentMLP, polyak
-from pemjax.networks import PlainMLP
+from pemjax.algorithms.agent_nets import ContinuousActorCritic, polyak
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
-class SAC:
+class SAC(ContinuousActorCritic):
     guarded = ("critic_loss", "actor_loss", "alpha_loss")
 
     def __init__(self, cfg, env):
-        self.cfg = cfg
-        self.n, self.adim = env.num_agents, env.action_dim
-        self.amask = jnp.asarray(env.action_mask, jnp.float32)                 # [N, A]
-        self.low, self.high = float(env.action_low), float(env.action_high)
-        self.scale, self.mid = (self.high - self.low) / 2.0, (self.high + self.low) / 2.0
-        hidden = tuple(cfg.hidden)
-        self.actor = AgentMLP(PlainMLP(hidden, 2 * self.adim, cfg.activation, cfg.layer_norm), self.n, env.obs_mask)
-        self.critic = PlainMLP(hidden, 1, cfg.activation)
-        self.critic_in = env.global_state_dim + self.n * self.adim
+        super().__init__(cfg, env, heads=2)                                     # mean and log std
         self.target_entropy = -jnp.sum(self.amask, axis=1)                      # [N]: -|A_i|
         self.actor_tx, self.critic_tx = optax.adam(cfg.actor_lr), optax.adam(cfg.critic_lr)
         self.alpha_tx = optax.adam(cfg.alpha_lr)
@@ -51,7 +42,7 @@ class SAC:
     def init(self, key) -> Dict[str, Any]:
         k_a, k_c = jax.random.split(key)
         actor = self.actor.init(k_a)
-        critic = jax.vmap(lambda k: self.critic.init(k, jnp.zeros((self.critic_in,))))(jax.random.split(k_c, 2))
+        critic = self.init_critics(k_c)
         log_alpha = jnp.full((self.n,), math.log(self.cfg.alpha))
         return {"actor": actor, "critic": critic, "target_critic": critic, "log_alpha": log_alpha,
                 "actor_opt": jax.vmap(self.actor_tx.init)(actor), "critic_opt": self.critic_tx.init(critic),
@@ -69,27 +60,23 @@ class SAC:
         t = jnp.tanh(u)
         lp = -0.5 * jnp.square((u - mu) / jnp.exp(log_std)) - log_std - 0.5 * _LOG_2PI
         lp = lp - jnp.log(self.scale * (1.0 - jnp.square(t)) + 1e-6)
-        return (self.mid + self.scale * t) * amask, jnp.sum(lp * amask, axis=-1)
+        return (self.mid + self.scale * t) * amask, jnp.sum(lp * amask, axis=-1)   # = squash(u), t reused
 
     def act(self, actor_params, obs):
         mu, _ = self._heads(self.actor.apply_all(actor_params, obs))
-        return (self.mid + self.scale * jnp.tanh(mu)) * self.amask
+        return self.squash(mu, self.amask)
 
     def explore(self, key, ls, obs, env_steps):
         a, _ = self._sample(key, self.actor.apply_all(ls["actor"], obs), self.amask)
         return a
 
     # ---- learning --------------------------------------------------------------------------------
-    def q(self, critic_one, gs, actions):
-        x = jnp.concatenate([gs, actions.reshape(actions.shape[:-2] + (-1,))], axis=-1)
-        return self.critic.apply(critic_one, x)[..., 0]
-
     def update(self, key, ls, batches):
         cfg = self.cfg
         batch = jax.tree_util.tree_map(lambda v: v[0], batches)      # policy_freq = 1
         k_next, k_act = jax.random.split(key)
         alpha = jnp.exp(ls["log_alpha"])
-        twin = lambda critic, gs, a: jax.vmap(self.q, in_axes=(0, None, None))(critic, gs, a)
+        twin = self.twin_q
 
         a_next, lp_next = self._sample(k_next, self.actor.apply_all(ls["actor"], batch["next_obs"]), self.amask)
         q_next = jnp.min(twin(ls["target_critic"], batch["next_gs"], a_next), axis=0)

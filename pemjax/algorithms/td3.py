@@ -2,9 +2,10 @@
 ``Q_k(s, a_1..a_N)`` on the global state and the joint action, clipped double-Q targets with
 target-policy smoothing, delayed actor updates and polyak-averaged targets.
 
-One update group = ``policy_freq`` critic updates (each on its own sampled batch), then one actor
-update on the last batch and the soft updates of every target (HARL updates the actors and the
-targets on every ``policy_freq``-th critic update, with that update's batch):
+One update group = ``policy_freq`` critic updates (each on its own sampled batch, each followed by
+the critic targets' soft update), then one actor update on the last batch and the actor targets'
+soft update (HARL updates the actors and their targets on every ``policy_freq``-th critic update,
+with that update's batch, and the critic targets after every critic update):
 
 - critic: ``y = r + gamma (1 - terminated) min_k Q'_k(s', a')``, ``a'_i = clip(mu'_i(o'_i) +
   clip(eps, -c, c), low, high)``, ``eps ~ N(0, (sigma * scale)^2)``, ``c = noise_clip * scale``,
@@ -14,7 +15,8 @@ targets on every ``policy_freq``-th critic update, with that update's batch):
 - actors, HATD3: agents one after another (a fresh random order, or ``fixed_order``), starting
   from every actor's current action; each maximises ``Q_1(s, a)`` with the already updated
   agents' *new* actions, then its own action is recomputed with its new parameters;
-- targets: ``theta' <- (1 - polyak) theta' + polyak theta`` for actors and critics.
+- targets: ``theta' <- (1 - polyak) theta' + polyak theta`` (critics: every critic update;
+  actors: every actor update).
 
 Actors: a plain MLP with a tanh output scaled to the action box (``mean + scale * tanh``); acting
 adds ``N(0, (expl_noise * scale)^2)`` and clips. Padded action dimensions are zero throughout.
@@ -27,23 +29,15 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from pemjax.algorithms.agent_nets import AgentMLP, polyak
-from pemjax.networks import PlainMLP
+from pemjax.algorithms.agent_nets import ContinuousActorCritic, polyak
 
 
-class TD3:
+class TD3(ContinuousActorCritic):
     guarded = ("critic_loss", "actor_loss")
 
     def __init__(self, cfg, env, sequential: bool):
-        self.cfg, self.sequential = cfg, sequential
-        self.n, self.adim = env.num_agents, env.action_dim
-        self.amask = jnp.asarray(env.action_mask, jnp.float32)                 # [N, A]
-        self.low, self.high = float(env.action_low), float(env.action_high)
-        self.scale, self.mid = (self.high - self.low) / 2.0, (self.high + self.low) / 2.0
-        hidden = tuple(cfg.hidden)
-        self.actor = AgentMLP(PlainMLP(hidden, self.adim, cfg.activation, cfg.layer_norm), self.n, env.obs_mask)
-        self.critic = PlainMLP(hidden, 1, cfg.activation)
-        self.critic_in = env.global_state_dim + self.n * self.adim
+        super().__init__(cfg, env)
+        self.sequential = sequential
         self.actor_tx = optax.adam(cfg.actor_lr)
         self.critic_tx = optax.adam(cfg.critic_lr)
 
@@ -51,8 +45,7 @@ class TD3:
     def init(self, key) -> Dict[str, Any]:
         k_a, k_c = jax.random.split(key)
         actor = self.actor.init(k_a)
-        x = jnp.zeros((self.critic_in,))
-        critic = jax.vmap(lambda k: self.critic.init(k, x))(jax.random.split(k_c, 2))   # twin: [2, ...]
+        critic = self.init_critics(k_c)
         return {"actor": actor, "critic": critic, "target_actor": actor, "target_critic": critic,
                 "actor_opt": jax.vmap(self.actor_tx.init)(actor), "critic_opt": self.critic_tx.init(critic)}
 
@@ -60,7 +53,7 @@ class TD3:
     def act(self, actor_params, obs):
         """Deterministic actions ``[..., N, A]`` in the action box (zero in padded dimensions)."""
         out = self.actor.apply_all(actor_params, obs)
-        return (self.mid + self.scale * jnp.tanh(out)) * self.amask
+        return self.squash(out, self.amask)
 
     def explore(self, key, ls, obs, env_steps):
         a = self.act(ls["actor"], obs)
@@ -68,11 +61,6 @@ class TD3:
         return jnp.clip(a, self.low, self.high) * self.amask
 
     # ---- learning --------------------------------------------------------------------------------
-    def q(self, critic_one, gs, actions):
-        """One critic on the global state ``[B, G]`` and the joint action ``[B, N, A]``."""
-        x = jnp.concatenate([gs, actions.reshape(actions.shape[:-2] + (-1,))], axis=-1)
-        return self.critic.apply(critic_one, x)[..., 0]
-
     def target_actions(self, target_actor, next_obs, key):
         """Target-policy smoothing: the target actors' actions plus Gaussian noise of
         ``policy_noise`` (in units of the action box's half-width), clipped at ``noise_clip``,
@@ -86,12 +74,12 @@ class TD3:
     def _critic_step(self, ls, batch, key):
         cfg = self.cfg
         a_next = self.target_actions(ls["target_actor"], batch["next_obs"], key)
-        q_next = jax.vmap(self.q, in_axes=(0, None, None))(ls["target_critic"], batch["next_gs"], a_next)
+        q_next = self.twin_q(ls["target_critic"], batch["next_gs"], a_next)
         y = batch["reward"] + cfg.gamma * (1.0 - batch["terminated"]) * jnp.min(q_next, axis=0)
         y = jax.lax.stop_gradient(y)
 
         def loss(critic):
-            q = jax.vmap(self.q, in_axes=(0, None, None))(critic, batch["gs"], batch["action"])   # [2, B]
+            q = self.twin_q(critic, batch["gs"], batch["action"])   # [2, B]
             return jnp.sum(jnp.mean(jnp.square(q - y[None]), axis=1))
 
         l, g = jax.value_and_grad(loss)(ls["critic"])
@@ -105,7 +93,7 @@ class TD3:
         p_i = take(ls_actor)
 
         def loss(p):
-            own = (self.mid + self.scale * jnp.tanh(self.actor.apply_one(p, batch["obs"], agent))) * self.amask[agent]
+            own = self.squash(self.actor.apply_one(p, batch["obs"], agent), self.amask[agent])
             return -jnp.mean(self.q(critic_one, batch["gs"], actions.at[:, agent].set(own)))
 
         l, g = jax.value_and_grad(loss)(p_i)
@@ -128,7 +116,7 @@ class TD3:
             actor, opt, actions = carry
             p_i, o_i, l = self._agent_step(actor, take(opt, agent), agent, critic_one, batch, actions)
             actor, opt = put(actor, agent, p_i), put(opt, agent, o_i)
-            own = (self.mid + self.scale * jnp.tanh(self.actor.apply_one(p_i, batch["obs"], agent))) * self.amask[agent]
+            own = self.squash(self.actor.apply_one(p_i, batch["obs"], agent), self.amask[agent])
             return (actor, opt, actions.at[:, agent].set(jax.lax.stop_gradient(own))), l
 
         (actor, opt, _), losses = jax.lax.scan(body, (ls["actor"], ls["actor_opt"], actions), order)
