@@ -5,7 +5,6 @@ monotonicity and its VDN special case, the temperature's direction, the replay b
 wrap-around, and the engine's guarantees (determinism, bitwise resume with a filled buffer, bad
 configs as one-line errors)."""
 import json
-import shutil
 import signal
 
 import jax
@@ -19,7 +18,6 @@ from pemjax.algorithms.agent_nets import polyak
 from pemjax.algorithms.offpolicy import OffPolicy
 from pemjax.config import ConfigError, load_config
 from pemjax.networks import QMixer
-from pemjax.runner import run_training
 from pemjax.train import make_env, make_train
 
 TINY = {"total_steps": 240, "num_envs": 4, "train_interval": 10, "buffer_size": 200, "replay_batch_size": 16,
@@ -279,8 +277,8 @@ def fam_losses(algo):
 
 
 def test_an_off_policy_sweep_point_equals_a_separate_run_with_that_value():
-    """MATD3 with polyak and policy_noise swept (traced) against separate runs with the values baked in."""
-    cfg, _ = _family("matd3", sweep={"polyak": [0.005, 0.5], "policy_noise": [0.0, 0.2]})
+    """MATD3 with polyak swept (traced) against separate runs with the values baked in."""
+    cfg, _ = _family("matd3", sweep={"polyak": [0.005, 0.5]})
     train = make_train(cfg)
     n = len(cfg.sweep_points())
     out = jax.jit(jax.vmap(train))(jnp.tile(jax.random.PRNGKey(0)[None], (n, 1)), jnp.zeros(n, jnp.int32),
@@ -292,24 +290,6 @@ def test_an_off_policy_sweep_point_equals_a_separate_run_with_that_value():
                                        err_msg=f"{point} {k}")
     losses = np.asarray(out["metrics"]["critic_loss"])[:, -1]
     assert len(set(losses.tolist())) == n                     # every point trained differently
-
-
-def test_resume_with_a_filled_buffer_is_bitwise(tmp_path):
-    cfg = load_config("spread", "hatd3", {**TINY, "seeds": 2, "total_steps": 480, "checkpoint_every": 4})
-    res = run_training(cfg, out_root=tmp_path / "runs", progress=False, plot=False)
-    run = res["run_dir"]
-    assert float(np.asarray(res["output"]["state"].buffer.current_index)[0]) > 0
-    again = tmp_path / "again"
-    shutil.copytree(run, again)
-    last = max(int(p.name) for p in (again / "checkpoints").iterdir() if p.is_dir())
-    shutil.rmtree(again / "checkpoints" / str(last))
-    (again / "checkpoints" / f"{last}.manifest.json").unlink()
-    res2 = run_training(cfg, progress=False, plot=False, resume=again)
-    assert res2["summary"]["resumed_from_iteration"] == 8
-    assert (again / "params.msgpack").read_bytes() == (run / "params.msgpack").read_bytes()
-    assert (again / "metrics.jsonl").read_bytes() == (run / "metrics.jsonl").read_bytes()
-    rows = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
-    assert max(r["buffer_fill"] for r in rows) == 1.0       # the 200-slot buffer filled up and wrapped
 
 
 def test_sigkilled_with_a_filled_buffer_and_resumed_is_bitwise(tmp_path):

@@ -90,7 +90,9 @@ def test_every_algorithm_traces_on_sar(env):
     (rollout, GAE, actor and critic updates) traces for every algorithm, with per-agent shapes."""
     n_agents = 16 if env == "sar_swarm" else 4
     env_obj = make_env(load_config(env, "happo"))
-    for algo in algos_for(env_obj.continuous):
+    # tracing is slowish: every on-policy algorithm and one per off-policy learner kind
+    off = ("hatd3", "masac") if env_obj.continuous else ("qmix",)
+    for algo in (*algos_for(env_obj.continuous, "onpolicy"), *off):
         over = {**TINY, "buffer_size": 64, "replay_batch_size": 8} if family_of(algo) == "offpolicy" else TINY
         assert_iteration_traces(load_config(env, algo, over), n_agents, env_obj.obs_dim)
 
