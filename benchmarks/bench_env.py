@@ -11,6 +11,9 @@ Peers, measured in the same run on the same machine, for envs that have one:
   ``$PEMJAX_JAXMARL_PYTHON`` (a separate venv, because jaxmarl's dependencies would change the
   project's venv); skipped with a note otherwise.
 - mpe2's ``simple_spread_v3`` ``parallel_env``: a plain Python loop, one env, a few episodes.
+- For ``protoss_5v5`` / ``terran_5v5``: JaxMARL's SMAX ``smacv2_5_units`` (``HeuristicEnemySMAX``,
+  SMACv2-style unit types and start positions, 5 vs 5, its scripted enemy), uniform random
+  actions the same way as ours (legal or not on both sides).
 
     python benchmarks/bench_env.py [--envs spread,sar,sar_swarm] [--sizes 1,64,256,1024,4096] [--steps 200]
         [--actions discrete|continuous] [--quick]
@@ -18,7 +21,7 @@ Peers, measured in the same run on the same machine, for envs that have one:
 
 The defaults (what ``make bench-env`` runs) cover spread with its peers and the swarm
 search-and-rescue envs ``sar`` (4 UAVs) and ``sar_swarm`` (16 UAVs, the scaling case), which have
-no peer; ``--actions`` picks their action space too (``sar`` with discrete actions is
+no peer, and the StarCraft-like maps ``protoss_5v5`` / ``terran_5v5`` beside SMAX; ``--actions`` picks their action space too (``sar`` with discrete actions is
 ``sar_discrete``). 256 is among the sizes because issue 4 asks for SAR at 1, 256 and 4096 envs.
 
 ``--suite mamujoco`` (what ``make bench-mamujoco`` runs; needs the ``[brax]`` extra) measures
@@ -53,8 +56,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SIZES = (1, 64, 256, 1024, 4096)
-#: what ``make bench-env`` measures: spread (with peers) and both SAR presets (no peer)
-DEFAULT_ENVS = ("spread", "sar", "sar_swarm")
+#: what ``make bench-env`` measures: spread (with peers), both SAR presets (no peer), the
+#: StarCraft-like maps (SMAX as peer)
+DEFAULT_ENVS = ("spread", "sar", "sar_swarm", "protoss_5v5", "terran_5v5")
 #: ``--suite NAME`` -> (envs, sizes, steps per call, timed calls, default output file)
 SUITES = {
     "default": (DEFAULT_ENVS, DEFAULT_SIZES, 200, 5, "bench_env.json"),
@@ -62,7 +66,10 @@ SUITES = {
                  (1, 64, 512), 100, 3, "bench_mamujoco.json"),
 }
 #: our registry name -> names of the same task in the peer libraries
-PEERS = {"spread": {"jaxmarl": "MPE_simple_spread_v3", "mpe2": "simple_spread_v3"}}
+PEERS = {"spread": {"jaxmarl": "MPE_simple_spread_v3", "mpe2": "simple_spread_v3"},
+         # JaxMARL's SMAX with SMACv2-style unit and position generation, 5 vs 5, its heuristic enemy
+         "protoss_5v5": {"jaxmarl": "HeuristicEnemySMAX:smacv2_5_units"},
+         "terran_5v5": {"jaxmarl": "HeuristicEnemySMAX:smacv2_5_units"}}
 
 
 # ---- the measurement shared by ours and JaxMARL ---------------------------------------------------
@@ -146,7 +153,12 @@ def brax_peer(task: str, num_envs: int, steps: int, reps: int) -> Dict[str, floa
 def jaxmarl_inprocess(task: str, continuous: bool, num_envs: int, steps: int, reps: int) -> Dict[str, float]:
     import jaxmarl
 
-    env = jaxmarl.make(task, action_type="Continuous" if continuous else "Discrete")
+    if ":" in task:   # "HeuristicEnemySMAX:<map>": a SMAX scenario (discrete actions only)
+        from jaxmarl.environments.smax import map_name_to_scenario
+        env_id, map_name = task.split(":", 1)
+        env = jaxmarl.make(env_id, scenario=map_name_to_scenario(map_name))
+    else:
+        env = jaxmarl.make(task, action_type="Continuous" if continuous else "Discrete")
     agents = list(env.agents)
 
     def step_random(key, state):

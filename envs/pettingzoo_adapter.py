@@ -3,7 +3,9 @@
 The adapter is for interop and API testing, not speed: it steps one environment at a time from
 Python. Observations and actions are unpadded per agent (each agent's own ``obs_dims[i]`` /
 ``action_dims[i]``); agents leave ``env.agents`` once their episode has ended, and the caller
-resets (wrap the env without :class:`envs.wrappers.AutoResetWrapper`).
+resets (wrap the env without :class:`envs.wrappers.AutoResetWrapper`). An environment with per-step
+legal actions (``avail_actions``) reports them in PettingZoo's convention: ``infos[agent]
+["action_mask"]``, an int8 vector over the agent's actions (1 = legal), after every reset and step.
 """
 from __future__ import annotations
 
@@ -85,6 +87,7 @@ class PemjaxParallelEnv(ParallelEnv):
         self._reset_fn = jax.jit(_reset)
         self._step_fn = jax.jit(_step)
         self._global_state_fn = jax.jit(env.global_state)
+        self._avail_fn = jax.jit(env.avail_actions) if hasattr(env, "avail_actions") else None
         seed = int(np.random.SeedSequence().generate_state(1)[0]) if seed is None else int(seed)
         self._key = jax.random.PRNGKey(seed)
         self._state: Any = None
@@ -105,6 +108,11 @@ class PemjaxParallelEnv(ParallelEnv):
         # ``[N, ...]`` entries are per agent; anything else is shared by all agents.
         n = self.env.num_agents
         out = {a: {} for a in agents}
+        if self._avail_fn is not None:
+            avail = np.asarray(self._avail_fn(self._state))
+            for a in agents:
+                i = self._index[a]
+                out[a]["action_mask"] = avail[i, :self.env.action_dims[i]].astype(np.int8)
         for k, v in info.items():
             v = np.asarray(v)
             for a in agents:
@@ -146,7 +154,7 @@ class PemjaxParallelEnv(ParallelEnv):
         self._key, (obs, self._state) = self._reset_fn(self._key)
         self.agents = list(self.possible_agents)
         self._done = np.zeros(self.env.num_agents, bool)
-        return self._obs_dict(np.asarray(obs), self.agents), {a: {} for a in self.agents}
+        return self._obs_dict(np.asarray(obs), self.agents), self._info_dict({}, self.agents)
 
     def step(self, actions: Dict[str, Any]):
         if self._state is None or not self.agents:

@@ -54,3 +54,6 @@ register("sar_swarm", "envs.sar:sar_swarm")
 for _task in ("halfcheetah_6x1", "halfcheetah_2x3", "ant_4x2", "walker2d_2x3", "hopper_3x1", "humanoid_9|8"):
     register(_task, "envs.mamujoco:MaMuJoCo", task=_task)
 del _task
+# StarCraft-like micro-battles (per-step legal-action masks: env.avail_actions)
+register("protoss_5v5", "envs.smac:StarCraftLike", race="protoss")
+register("terran_5v5", "envs.smac:StarCraftLike", race="terran")

@@ -180,10 +180,12 @@ def render_episode(env: MultiAgentEnv, states_or_rollout: Any, path: Union[str, 
 
 
 def rollout_states(env: MultiAgentEnv, key: jax.Array, policy: Optional[Policy] = None,
-                   steps: Optional[int] = None) -> Any:
+                   steps: Optional[int] = None, state_policy: Optional[Callable[[jax.Array, Any], jax.Array]] = None
+                   ) -> Any:
     """States of one episode, stacked along a leading time axis: the reset state, then one per
     step up to and including the step that ends the episode (at most ``steps``, default
-    ``env.max_steps``). ``policy(key, obs) -> actions``; default uniform random actions.
+    ``env.max_steps``). ``policy(key, obs) -> actions``, or ``state_policy(key, state) -> actions`` for
+    scripted policies that read the true state; default uniform random actions.
     Wrapped envs are rolled out unwrapped (auto-reset would hide the episode end)."""
     env = _unwrap(env)
     steps = env.max_steps if steps is None else int(steps)
@@ -199,7 +201,8 @@ def rollout_states(env: MultiAgentEnv, key: jax.Array, policy: Optional[Policy] 
         def body(carry, k):
             obs, state = carry
             k_act, k_step = jax.random.split(k)
-            obs, state, _, term, trunc, _ = env.step(k_step, state, act(k_act, obs))
+            action = act(k_act, obs) if state_policy is None else state_policy(k_act, state)
+            obs, state, _, term, trunc, _ = env.step(k_step, state, action)
             return (obs, state), (state, jnp.any(term | trunc))
 
         _, (states, done) = jax.lax.scan(body, (obs, state), jax.random.split(k_run, steps))
@@ -215,7 +218,8 @@ def rollout_states(env: MultiAgentEnv, key: jax.Array, policy: Optional[Policy] 
 def main(argv: Optional[Sequence[str]] = None) -> None:
     from envs import make
 
-    p = argparse.ArgumentParser(description="Render a scripted episode (spread, sar*) to GIF and PNG.")
+    p = argparse.ArgumentParser(description="Render a scripted episode (spread, sar*, protoss_5v5, terran_5v5) "
+                                            "to GIF and PNG.")
     p.add_argument("--env", default="spread")
     p.add_argument("--out", default="docs/images")
     p.add_argument("--seed", type=int, default=0)
@@ -228,7 +232,11 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     elif not args.random and args.env.startswith("sar"):
         from envs.sar import scripted_policy
         policy, label = scripted_policy(env), "scripted: scouts sweep, rescuers winch"
-    states = rollout_states(env, jax.random.PRNGKey(args.seed), policy)
+    state_policy = None
+    if not args.random and hasattr(env, "avail_actions") and args.env.endswith("_5v5"):
+        from envs.smac.scripted import focus_fire_policy
+        state_policy, label = (lambda k, s: focus_fire_policy(k, env, s)), "scripted: focus fire vs the built-in opponent"
+    states = rollout_states(env, jax.random.PRNGKey(args.seed), policy, state_policy=state_policy)
     for ext in (".gif", ".png"):
         out = render_episode(env, states, Path(args.out) / f"{args.env}{ext}", title=f"{args.env} — {label}")
         print(f"wrote {out} ({out.stat().st_size} bytes)")

@@ -44,7 +44,10 @@ class Wrapper(MultiAgentEnv):  # metadata properties are attached below the clas
         # Only reached for attributes not found normally: env-specific extras (e.g. ``draw``).
         if attr == "_env":  # not yet set (copy/pickle): avoid infinite recursion
             raise AttributeError(attr)
-        return getattr(self._env, attr)
+        value = getattr(self._env, attr)
+        if attr == "avail_actions":  # per-step legal actions read the inner env's own state
+            return lambda state: value(self.inner_state(state))
+        return value
 
     @property
     def unwrapped(self) -> MultiAgentEnv:
@@ -104,7 +107,8 @@ class AutoResetWrapper(Wrapper):
     the old one, so the trainer can tell truncation (bootstrap) from termination (don't).
     ``info["final_obs"]`` ``[N, obs_dim]`` and ``info["final_global_state"]``
     ``[global_state_dim]`` are the observation and critic input that step produced — the values
-    to bootstrap from; on steps that end nothing they equal the returned ones.
+    to bootstrap from; on steps that end nothing they equal the returned ones. An env with per-step
+    legal actions also gets ``info["final_avail"]`` ``[N, A]``, the legal actions in that state.
 
     The step key is split in two: one half steps the inner env, the other seeds the reset, so a
     wrapped rollout is a deterministic function of its keys. The reset is computed every step and
@@ -119,6 +123,8 @@ class AutoResetWrapper(Wrapper):
         info = dict(info)
         info["final_obs"] = obs
         info["final_global_state"] = self._env.global_state(next_state)
+        if hasattr(self._env, "avail_actions"):
+            info["final_avail"] = self._env.avail_actions(next_state)
         obs = jnp.where(done, reset_obs, obs)
         next_state = _select(done, reset_state, next_state)
         return obs, next_state, reward, terminated, truncated, info
@@ -141,7 +147,9 @@ class EpisodeStatsWrapper(Wrapper):
     - ``episode_agent_return_mean``: team return / number of agents;
     - ``episode_length``: number of steps of the episode;
     - ``episode_normalized_return``: the inner ``info["normalized_return"]`` of the final step,
-      present only when the inner env reports that key (e.g. SAR).
+      present only when the inner env reports that key (e.g. SAR);
+    - ``episode_won``: the inner ``info["won"]`` of the final step, present only when the inner env
+      reports that key (the StarCraft-like battles).
 
     Use it outermost, around :class:`AutoResetWrapper`; the counters restart on their own at
     every episode end, whatever is inside.
@@ -169,6 +177,8 @@ class EpisodeStatsWrapper(Wrapper):
         if "normalized_return" in info:
             info["episode_normalized_return"] = jnp.where(
                 done, jnp.asarray(info["normalized_return"], jnp.float32), 0.0)
+        if "won" in info:
+            info["episode_won"] = done & jnp.asarray(info["won"], bool)
         state = EpisodeStatsState(env_state=env_state,
                                   team_return=jnp.where(done, 0.0, team_return),
                                   length=jnp.where(done, 0, length))

@@ -198,6 +198,8 @@ def _train(args, **run_kwargs) -> int:
                  f"(95% CI)")
     if "final_eval_normalized_return_mean" in s:
         line += f" | normalized {s['final_eval_normalized_return_mean']:.3f}"
+    if "final_eval_win_rate_mean" in s:
+        line += f" | win rate {s['final_eval_win_rate_mean']:.3f}"
     if s["resumed_from_iteration"]:
         line += f" | resumed at iteration {s['resumed_from_iteration']}"
     sps = "no steps left to run" if s["steps_per_second"] is None else f"{s['steps_per_second']:,.0f} env-steps/s"

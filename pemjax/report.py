@@ -22,6 +22,10 @@ def _finals(ev: Dict[str, np.ndarray], rows) -> Dict[str, Any]:
         fn = ev["eval_normalized_return"][rows, -1]
         out["final_eval_normalized_return_mean"] = float(np.mean(fn))
         out["final_eval_normalized_return_std"] = float(np.std(fn))
+    if "eval_win_rate" in ev:
+        fw = ev["eval_win_rate"][rows, -1]
+        out["final_eval_win_rate_mean"] = float(np.mean(fw))
+        out["final_eval_win_rate_std"] = float(np.std(fw))
     return out
 
 
@@ -33,7 +37,7 @@ def summary(cfg: Config, ev: Dict[str, np.ndarray], steps_per_iteration: int, **
             "total_steps": cfg.num_iterations * steps_per_iteration}
     if not cfg.sweep:
         finals = _finals(ev, slice(None))
-        normalized = {k: finals.pop(k) for k in list(finals) if "normalized" in k}
+        normalized = {k: finals.pop(k) for k in list(finals) if "normalized" in k or "win_rate" in k}
         return {**head, **finals, **timing, **normalized}
     s = cfg.seeds
     points = [{"point": p, "values": values, **_finals(ev, slice(p * s, (p + 1) * s))}

@@ -57,10 +57,17 @@ class ActorSet:
             return out.reshape(lead + out.shape[-1:]), std.reshape(lead + std.shape[-1:])
         return jax.vmap(self.policy.apply, in_axes=(0, 1, 0), out_axes=1)(params, x, mask)
 
-    def act(self, key, params, obs, deterministic: bool = False):
-        """Actions and their log-probs for ``obs [B, N, obs_dim]``."""
-        out, std = self.apply_all(params, self.actor_input(obs))
+    def legal(self, avail=None):
+        """The action mask to use: the static ``action_mask`` [N, A], and-ed with the environment's
+        per-step legal actions ``avail [..., N, A]`` where it has them."""
         amask = jnp.asarray(self.action_mask)
+        return amask if avail is None else jnp.logical_and(amask, avail)
+
+    def act(self, key, params, obs, deterministic: bool = False, avail=None):
+        """Actions and their log-probs for ``obs [B, N, obs_dim]`` (only legal actions when ``avail
+        [B, N, A]`` is given)."""
+        out, std = self.apply_all(params, self.actor_input(obs))
+        amask = self.legal(avail)
         if deterministic:
             a = self.policy.mode(out, amask)
         else:
@@ -81,6 +88,8 @@ class Transition:
     final_global_state: jnp.ndarray  # [E, G] critic input of the state the step reached (pre-reset)
     episode_done: jnp.ndarray  # [E]
     episode_return: jnp.ndarray  # [E] team return of the episode that just ended (else 0)
+    #: [E, N, A] legal actions when acting (environments with per-step masks), else None
+    avail: Any = None
 
 
 def team_reward(reward, how: str):
@@ -89,14 +98,18 @@ def team_reward(reward, how: str):
 
 def rollout(env, actors: ActorSet, critic: Critic, actor_params, critic_params, env_state, obs, key,
             length: int, reward_reduce: str):
-    """Run ``length`` steps of ``E`` vmapped environments. Returns (env_state, obs, Transition[T, E])."""
+    """Run ``length`` steps of ``E`` vmapped environments. Returns (env_state, obs, Transition[T, E]).
+    An environment with per-step legal actions (an ``avail_actions(state)`` method) has its actions
+    sampled among the legal ones, and the masks travel in ``Transition.avail`` to the update."""
     step_env = jax.vmap(env.step)
     global_state = jax.vmap(env.global_state)
+    avail_of = jax.vmap(env.avail_actions) if hasattr(env, "avail_actions") else None
 
     def body(carry, _):
         env_state, obs, key = carry
         key, k_act, k_env = jax.random.split(key, 3)
-        action, log_prob = actors.act(k_act, actor_params, obs)
+        avail = None if avail_of is None else avail_of(env_state)
+        action, log_prob = actors.act(k_act, actor_params, obs, avail=avail)
         gs = global_state(env_state)
         value = critic.apply(critic_params, gs)
         keys = jax.random.split(k_env, obs.shape[0])
@@ -104,7 +117,8 @@ def rollout(env, actors: ActorSet, critic: Critic, actor_params, critic_params, 
         tr = Transition(obs=obs, global_state=gs, action=action, log_prob=log_prob, value=value,
                         reward=team_reward(reward, reward_reduce), terminated=jnp.any(term, axis=-1),
                         truncated=jnp.any(trunc, axis=-1), final_global_state=info["final_global_state"],
-                        episode_done=info["episode_done"], episode_return=info["episode_team_return"])
+                        episode_done=info["episode_done"], episode_return=info["episode_team_return"],
+                        avail=avail)
         return (env_state, next_obs, key), tr
 
     (env_state, obs, _), traj = jax.lax.scan(body, (env_state, obs, key), None, length)

@@ -71,6 +71,7 @@ class Engine:
         _, st = jax.eval_shape(env.reset, k)
         info = jax.eval_shape(lambda s: env.step(k, s, env.sample_actions(k))[5], st)
         self.has_normalized_return = "episode_normalized_return" in info
+        self.has_won = "episode_won" in info
 
     # ---- hyperparameters -----------------------------------------------------------------------
     def hparams(self) -> Dict[str, np.ndarray]:
@@ -107,7 +108,7 @@ class Engine:
     def evaluate(self, params, key, algo=None) -> Dict[str, jax.Array]:
         """Deterministic policy (of ``algo``, default the config's family), ``eval_episodes`` fresh
         episodes: the mean (and std) team return of each environment's first episode, and the
-        normalized return if the env reports one."""
+        normalized return and the win rate if the env reports them."""
         env, cfg, policy = self.env, self.cfg, (algo or self.algo).policy
         avail_of = jax.vmap(env.avail_actions) if hasattr(env, "avail_actions") else None
         k_reset, k_run = jax.random.split(key)
@@ -115,17 +116,19 @@ class Engine:
         zeros = jnp.zeros((cfg.eval_episodes,))
 
         def body(carry, k):
-            state, obs, seen, ret, norm = carry
+            state, obs, seen, ret, norm, won = carry
             action = policy(params, obs, None if avail_of is None else avail_of(state))
             obs, state, _, _, _, info = jax.vmap(env.step)(jax.random.split(k, cfg.eval_episodes), state, action)
             first = jnp.logical_and(info["episode_done"], jnp.logical_not(seen))
             ret = jnp.where(first, info["episode_team_return"], ret)
             if "episode_normalized_return" in info:
                 norm = jnp.where(first, info["episode_normalized_return"], norm)
-            return (state, obs, jnp.logical_or(seen, first), ret, norm), None
+            if "episode_won" in info:
+                won = jnp.where(first, info["episode_won"].astype(jnp.float32), won)
+            return (state, obs, jnp.logical_or(seen, first), ret, norm, won), None
 
-        init = (state, obs, jnp.zeros((cfg.eval_episodes,), bool), zeros, zeros)
-        (_, _, seen, ret, norm), _ = jax.lax.scan(body, init, jax.random.split(k_run, env.max_steps))
+        init = (state, obs, jnp.zeros((cfg.eval_episodes,), bool), zeros, zeros, zeros)
+        (_, _, seen, ret, norm, won), _ = jax.lax.scan(body, init, jax.random.split(k_run, env.max_steps))
         # every registered env ends an episode within max_steps; statistics use completed ones only
         n = jnp.maximum(jnp.sum(seen), 1)
         mean = jnp.sum(jnp.where(seen, ret, 0.0)) / n
@@ -134,6 +137,8 @@ class Engine:
                "eval_completed": jnp.mean(seen.astype(jnp.float32))}
         if self.has_normalized_return:
             out["eval_normalized_return"] = jnp.sum(jnp.where(seen, norm, 0.0)) / n
+        if self.has_won:
+            out["eval_win_rate"] = jnp.sum(jnp.where(seen, won, 0.0)) / n
         return out
 
     # ---- the chunk function ----------------------------------------------------------------------

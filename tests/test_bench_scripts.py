@@ -133,6 +133,7 @@ def test_bench_train_tiny_run(tmp_path, capsys):
     assert all(g["status"] in ("not measured", "n/a (configs changed by --set)") for g in res["goals"])
 
 
+@pytest.mark.slow   # 3 compiles; that a sweep point equals its separate run is in tests/test_train.py
 def test_bench_sweep_tiny_run(tmp_path, capsys):
     out = tmp_path / "sweep.json"
     tiny = {"num_envs": 2, "rollout_len": 8, "hidden": [8], "eval_episodes": 2, "eval_every": 2}

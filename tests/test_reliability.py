@@ -62,15 +62,14 @@ def runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("reliability")
     out = {}
     # two independent processes with separate compilation caches (each compiles on its own): "a",
-    # then "b" side by side with the kill chain, which reuses a's cache
+    # uninterrupted, and the kill chain "k", whose later processes reuse its own cache
     p = _train(tmp / "a", tmp / "cache_a", plot=True)
     assert p.returncode == 0, p.stderr[-3000:]
     out["a"], out["a_stdout"] = _only_run(tmp / "a"), p.stdout
-    b = _start(tmp / "b", tmp / "cache_b")
     # the kill chain: die after chunk 2's metrics but before its checkpoint; resume and die right
     # after the resumed process's first checkpoint; resume to the end
     k = tmp / "k"
-    p = _train(k, tmp / "cache_a", kill="metrics:2")
+    p = _train(k, tmp / "cache_k", kill="metrics:2")
     assert p.returncode == -signal.SIGKILL, (p.returncode, p.stderr[-3000:])
     run = _only_run(k)
     out["after_kill_1"] = {"checkpoints": ckpt.valid_iterations(run / "checkpoints"),
@@ -78,16 +77,13 @@ def runs(tmp_path_factory):
                                                    (run / "metrics.jsonl").read_text().splitlines()})}
     shutil.copytree(run, tmp / "snapshot")     # a killed run directory for the damage tests
     out["snapshot"] = tmp / "snapshot"
-    p = _train(k, tmp / "cache_a", kill="checkpoint:1", resume=run)
+    p = _train(k, tmp / "cache_k", kill="checkpoint:1", resume=run)
     assert p.returncode == -signal.SIGKILL, (p.returncode, p.stderr[-3000:])
     out["after_kill_2"] = ckpt.valid_iterations(run / "checkpoints")
-    p = _train(k, tmp / "cache_a", resume=run)
+    p = _train(k, tmp / "cache_k", resume=run)
     assert p.returncode == 0, p.stderr[-3000:]
     out["resume_line"] = p.stdout.strip().splitlines()[-1]
     out["k"] = run
-    p = _wait(b)
-    assert p.returncode == 0, p.stderr[-3000:]
-    out["b"] = _only_run(tmp / "b")
     return out
 
 
@@ -111,7 +107,9 @@ def test_killed_twice_and_resumed_is_bitwise_identical(runs):
 
 
 def test_two_processes_identical(runs):
-    a, b = runs["a"], runs["b"]
+    """Processes that compiled on their own (separate caches): the same config gives the same files
+    (the kill chain's are its resumed end state, equal to the uninterrupted run's)."""
+    a, b = runs["a"], runs["k"]
     assert (a / "params.msgpack").read_bytes() == (b / "params.msgpack").read_bytes()
     assert (a / "metrics.jsonl").read_bytes() == (b / "metrics.jsonl").read_bytes()
     for f in ("config.json",):

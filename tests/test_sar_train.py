@@ -84,7 +84,7 @@ def test_run_training_on_sar(env, algo, tmp_path):
     assert s["final_eval_normalized_return_mean"] == pytest.approx(np.mean(finals), abs=1e-6)
 
 
-@pytest.mark.parametrize("env", SAR_ENVS + ("sar_swarm",))
+@pytest.mark.parametrize("env", SAR_ENVS + (pytest.param("sar_swarm", marks=pytest.mark.slow),))
 def test_every_algorithm_traces_on_sar(env):
     """The cheap path for the algorithms the runs above do not compile: a training iteration
     (rollout, GAE, actor and critic updates) traces for every algorithm, with per-agent shapes."""

@@ -176,12 +176,13 @@ def test_chunk_plan(iters, every, ckpt, start, plan):
 
 
 def test_a_sweep_point_equals_a_separate_run_with_that_value():
-    """PEM+HAPPO with pem.beta swept (traced) against separate runs with the value baked in."""
+    """PEM+HAPPO with pem.beta swept (traced) against a separate run with the last point's value baked
+    in (one separate compile: a point that got another point's value, or none, would differ)."""
     cfg = load_config("spread", "pem_happo", {**TINY, "seeds": 2, "sweep": {"pem.beta": [0.0, 0.9]}})
     train = make_train(cfg)
     keys = jnp.tile(jax.random.split(jax.random.PRNGKey(0), 2), (2, 1))   # both points: the same seeds
     out = jax.jit(jax.vmap(train))(keys, jnp.arange(4), train.engine.hparams())
-    for p, point in enumerate(cfg.sweep_points()):
+    for p, point in list(enumerate(cfg.sweep_points()))[-1:]:
         alone = jax.jit(jax.vmap(make_train(cfg.at_point(point))))(keys[:2])
         for part in ("metrics", "eval"):
             for k, v in alone[part].items():

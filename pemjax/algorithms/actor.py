@@ -104,11 +104,12 @@ class ActorUpdate:
         return params, opt_state, pem_state, jax.tree_util.tree_map(lambda v: jnp.mean(v, axis=(0, 1)), met)
 
     # ---- HAPPO / HAA2C ---------------------------------------------------------------------------
-    def sequential(self, key, params, opt_state, pem_state, obs, actions, old_logp, adv):
+    def sequential(self, key, params, opt_state, pem_state, obs, actions, old_logp, adv, avail=None):
         """Agents in a fresh random order, each updated with ``M`` = product of the already
         updated agents' new/old ratios (recomputed over the whole batch after each agent).
 
-        ``obs [B, N, D]``, ``actions [B, N, ...]``, ``old_logp [B, N]``, ``adv [B]``."""
+        ``obs [B, N, D]``, ``actions [B, N, ...]``, ``old_logp [B, N]``, ``adv [B]``; ``avail [B, N, A]``
+        the legal actions of each sample (None: only the static masks)."""
         actors, policy = self.actors, self.actors.policy
         n = actors.num_agents
         in_mask, a_mask = jnp.asarray(actors.input_mask), jnp.asarray(actors.action_mask)
@@ -124,8 +125,12 @@ class ActorUpdate:
             x_i, a_i = jnp.take(x_all, agent, axis=1), jnp.take(actions, agent, axis=1)
             lp_i = jnp.take(old_logp, agent, axis=1)
             im, am = in_mask[agent], a_mask[agent]
+            if avail is not None:   # [B, A]: this agent's legal actions per sample
+                am = jnp.logical_and(am, jnp.take(avail, agent, axis=1))
 
             def make_objective(mb):
+                am = mb["am"] if "am" in mb else a_mask[agent]
+
                 def objective(p):
                     out, std = policy.apply(p, mb["x"], im)
                     logp = policy.log_prob(mb["a"], out, std, am)
@@ -138,6 +143,8 @@ class ActorUpdate:
                 return objective
 
             batch = {"x": x_i, "a": a_i, "old_logp": lp_i, "adv": adv, "factor": factor}
+            if avail is not None:
+                batch["am"] = am
             p_i, o_i, s_i, met = self._epochs(k, p_i, o_i, s_i, batch, make_objective)
             out, std = policy.apply(p_i, x_i, im)
             new_logp = policy.log_prob(a_i, out, std, am)
@@ -157,7 +164,7 @@ class ActorUpdate:
         return params, opt_state, pem_state, out
 
     # ---- MAPPO ------------------------------------------------------------------------------------
-    def simultaneous(self, key, params, opt_state, pem_state, obs, actions, old_logp, adv):
+    def simultaneous(self, key, params, opt_state, pem_state, obs, actions, old_logp, adv, avail=None):
         """One shared actor, all agents at once, no ``M`` factor. PEM: one scalar state per agent
         (the objective adds their mean, Alg. 1's E_i[m_t^i]); gradient mode filters the gradient of
         the agents' mean entropy with one state."""
@@ -166,10 +173,12 @@ class ActorUpdate:
         x = actors.actor_input(obs)
 
         def make_objective(mb):
+            am = mb["am"] if "am" in mb else a_mask
+
             def objective(p):
                 out, std = actors.apply_all(p, mb["x"])
-                logp = policy.log_prob(mb["a"], out, std, a_mask)          # [b, N]
-                h = jnp.mean(policy.entropy(out, std, a_mask), axis=0)       # [N]
+                logp = policy.log_prob(mb["a"], out, std, am)              # [b, N]
+                h = jnp.mean(policy.entropy(out, std, am), axis=0)           # [N]
                 l_clip = self.objective(logp, mb["old_logp"], mb["adv"][:, None], 1.0, self.clip)
                 ratio = jnp.exp(logp - mb["old_logp"])
                 aux = {"approx_kl": jnp.mean((ratio - 1.0) - (logp - mb["old_logp"])),
@@ -179,5 +188,7 @@ class ActorUpdate:
             return objective
 
         batch = {"x": x, "a": actions, "old_logp": old_logp, "adv": adv}
+        if avail is not None:
+            batch["am"] = actors.legal(avail)
         params, opt_state, pem_state, met = self._epochs(key, params, opt_state, pem_state, batch, make_objective)
         return params, opt_state, pem_state, met

@@ -70,8 +70,11 @@ class OffPolicy:
         act = jax.eval_shape(env.sample_actions, k)
         z = lambda s: jnp.zeros(s.shape, s.dtype)
         gs = jnp.zeros((env.global_state_dim,))
-        return {"obs": z(obs), "gs": gs, "action": z(act), "reward": jnp.zeros(()), "terminated": jnp.zeros(()),
-                "next_obs": z(obs), "next_gs": gs}
+        out = {"obs": z(obs), "gs": gs, "action": z(act), "reward": jnp.zeros(()), "terminated": jnp.zeros(()),
+               "next_obs": z(obs), "next_gs": gs}
+        if self.dynamic_avail:   # the legal actions of the next state, for the targets' maxima
+            out["next_avail"] = jnp.zeros((env.num_agents, env.action_dim), bool)
+        return out
 
     def init(self, key) -> OffPolicyState:
         k_learn, k_env, key = jax.random.split(key, 3)
@@ -104,6 +107,8 @@ class OffPolicy:
             tr = {"obs": obs, "gs": gs, "action": action, "reward": team_reward(reward, cfg.reward_reduce),
                   "terminated": jnp.any(term, axis=-1).astype(jnp.float32),
                   "next_obs": info["final_obs"], "next_gs": info["final_global_state"]}
+            if self.dynamic_avail:
+                tr["next_avail"] = info["final_avail"]
             buffer = self.buffer.add(buffer, tr)
             stats = (info["episode_done"], info["episode_team_return"])
             return (env_state, next_obs, buffer), stats

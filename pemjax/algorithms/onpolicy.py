@@ -105,7 +105,7 @@ class OnPolicy:
         update = self.actor_update.sequential if cfg.sequential else self.actor_update.simultaneous
         actor_params, actor_opt, pem_state, a_met = update(
             k_actor, ts.actor_params, ts.actor_opt, ts.pem, flat(traj.obs), flat(traj.action),
-            flat(traj.log_prob), adv_n)
+            flat(traj.log_prob), adv_n, avail=None if traj.avail is None else flat(traj.avail))
         critic_params, critic_opt, vnorm, c_met = self.critic_update(
             k_critic, ts.critic_params, ts.critic_opt, ts.vnorm, flat(traj.global_state), flat(traj.value),
             flat(returns))
@@ -118,9 +118,8 @@ class OnPolicy:
         return ts, metrics
 
     def policy(self, params, obs, avail=None):
-        """Gaussian mean / argmax over each agent's valid actions."""
-        del avail  # no registered env has per-step action masks yet; the static masks apply
-        return self.actors.act(None, params, obs, deterministic=True)[0]
+        """Gaussian mean / argmax over each agent's valid (and, given ``avail``, legal) actions."""
+        return self.actors.act(None, params, obs, deterministic=True, avail=avail)[0]
 
     def policy_params(self, ts: TrainState):
         return ts.actor_params

@@ -79,7 +79,7 @@ class QLearning:
         batch = jax.tree_util.tree_map(lambda v: v[0], batches)      # one batch per update
         target = ls["target"]
         # double Q: the online networks choose a', the target networks value it
-        a_next = jnp.argmax(self.values(ls["params"]["q"], batch["next_obs"]), axis=-1)
+        a_next = jnp.argmax(self.values(ls["params"]["q"], batch["next_obs"], batch.get("next_avail")), axis=-1)
         q_next = self._chosen(self.q_net.apply_all(target["q"], batch["next_obs"]), a_next)      # [B, N]
         not_done = 1.0 - batch["terminated"]
 

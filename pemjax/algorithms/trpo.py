@@ -124,9 +124,9 @@ class TrustRegionUpdate:
     def init_pem(self, actor_params):
         return P.pem_init((self.actors.num_agents,))
 
-    def sequential(self, key, params, opt_state, pem_state, obs, actions, old_logp, adv):
-        """``obs [B, N, D]``, ``actions [B, N, ...]``, ``old_logp [B, N]``, ``adv [B]``; ``opt_state``
-        is passed through (HATRPO has no optimizer)."""
+    def sequential(self, key, params, opt_state, pem_state, obs, actions, old_logp, adv, avail=None):
+        """``obs [B, N, D]``, ``actions [B, N, ...]``, ``old_logp [B, N]``, ``adv [B]``, ``avail [B, N, A]``
+        legal actions or None; ``opt_state`` is passed through (HATRPO has no optimizer)."""
         actors, policy = self.actors, self.actors.policy
         n = actors.num_agents
         in_mask, a_mask = jnp.asarray(actors.input_mask), jnp.asarray(actors.action_mask)
@@ -140,6 +140,8 @@ class TrustRegionUpdate:
             x_i, a_i = jnp.take(x_all, agent, axis=1), jnp.take(actions, agent, axis=1)
             lp_i = jnp.take(old_logp, agent, axis=1)
             im, am = in_mask[agent], a_mask[agent]
+            if avail is not None:
+                am = jnp.logical_and(am, jnp.take(avail, agent, axis=1))
             flat0, unravel = ravel_pytree(p_i)
             dist = lambda flat: policy.apply(unravel(flat), x_i, im)
             out0, std0 = jax.lax.stop_gradient(dist(flat0))

@@ -1,0 +1,498 @@
+"""StarCraft-like micro-battles (``protoss_5v5``, ``terran_5v5``): SMACv2's decision structure and
+unit mix as a JAX-native task. Not the StarCraft II engine: the rules below are the whole game.
+
+Teams: ``n_units`` learning agents (allies, unit indices ``0..N-1``) against ``n_enemies`` units of a
+built-in scripted opponent (indices ``N..N+M-1``), unit statistics from ``envs.smac.units``.
+
+**Episode.** Each reset draws the allies' unit types (probabilities 0.45 / 0.45 / 0.10 for the race's
+three types; a terran team of medivacs only gets its first unit redrawn as marine or marauder, 50/50);
+the enemy team has the same composition (when ``n_enemies == n_units``; otherwise its own draw under
+the same rules). Start positions, each with probability 0.5: *reflect* — allies uniform in the left
+half of the 32 x 32 map, enemies at the mirror images ``(32 - x, y)``; *surrounded* — allies within
+1 of the centre, enemies in 1..min(4, M) groups (uniform) on distinct diagonals at a common distance
+uniform in [6, 9] from the centre, each unit within 1 of its group's point. Every unit starts at full
+hp and shield, medivacs with 50 energy, and weapons at a random point of their cooldown (uniform in
+[0, cooldown)): the only randomness besides the layout, and what breaks the tie of a mirrored battle.
+
+**One step** = 8 game frames at 22.4 frames per second (``STEP_SECONDS`` = 0.357 s), integrated in
+``substeps`` equal sub-steps (default: the fewest with which the race's fastest unit moves no more
+than its smallest radius per sub-step: 3 for protoss, 4 for terran). The agents' orders are fixed for the step; the opponent decides
+every sub-step. One sub-step, all units simultaneously, from the state at its start:
+
+1. cooldowns tick down by ``dt``;
+2. an order with a target is *valid* while the target is alive (heal: and bio, damaged, and the
+   healer has energy). A unit with a valid target within range (edge-to-edge distance <= range +
+   ``RANGE_SLACK`` = 0.001, the slack absorbing float rounding; every range test uses it)
+   holds position and, if its cooldown is 0, attacks: one attack = ``hits`` hits on the target,
+   plus, for the colossus, the same hits on every other unit of the target's team whose edge lies
+   within 0.5 of the target's edge (the disc simplification of its line splash); its cooldown is
+   reset. A healer with a valid target in range heals ``min(12.6 dt, energy * 3, hp deficit)``,
+   paying 1 energy per 3 hp. A valid target out of range is chased (moved toward, stopping at range).
+   An invalid target means standing still, except that an ally's attack order whose target died
+   during the step passes to the closest living enemy in range (StarCraft's automatic target
+   acquisition; re-chosen every sub-step, -1 when none is in range), for the rest of the step;
+3. each hit is ``damage + bonus`` (bonus when the target has the attribute) against shields first;
+   the part that gets through to hp is reduced by the target's armour but is at least 0.5 (a hit the
+   shields absorb whole deals no hp damage). Hits on one unit are applied in shooter-index order,
+   each shooter's hits one after another, so the shield absorbs the first ones;
+4. hp = hp - damage; a unit at hp <= 0 dies (hp 0) even if healed in the same sub-step; living units
+   then receive their heals (capped at max hp);
+5. units that neither hold a target in range nor died move: chasing, or along their move order by
+   ``speed * dt`` (allies' moves: N / S / E / W; the opponent moves toward a point, never past it);
+   positions stay inside the map. Units do not collide with each other;
+6. shields regenerate 2 per second once 10 s have passed since the unit last took damage; medivac
+   energy regenerates 0.7875 per second up to 200.
+
+**Actions** (discrete, per agent, ``A = 6 + max(M, N)``): 0 no-op (the only legal action of a dead
+unit), 1 stop (stand still, no attack), 2-5 move N (+y) / S (-y) / E (+x) / W (-x), ``6 + j``: attack
+enemy ``j`` — for a medivac: heal ally ``j``. ``avail_actions(state)`` ``[N, A]`` is exact: stop is
+always legal for a living unit, a move unless a full step of it would leave the map, an attack only
+on a living enemy in range, a heal only on a living, damaged, bio ally in range while the medivac has
+energy. An illegal action is executed as stop (a dead unit's as no-op), never as a hit.
+
+**Opponent** (inside the step): each enemy attacks the closest ally in range; if none is, it moves
+toward the closest ally within its sight, else toward the centre of the living allies (attack-move:
+re-decided every sub-step). An enemy medivac heals the most damaged (lowest hp fraction) bio ally in
+range, else follows the centre of its living non-medivac teammates (stopping within 1 of it).
+``mirror_step`` runs the same script for both teams (the mirror match baseline).
+
+**Reward** (SMACv2's ``reward_only_positive``, team reward given to every agent): hp + shield removed
+from enemies, + 10 per enemy killed, + 200 for a win, times ``20 / (sum of the enemies' max hp and
+shields + 10 M + 200)``; the damage credit is capped at the enemies' total max hp + shields (healing
+and shield regeneration could otherwise let it grow without bound), so an episode's return is at most
+20. ``info["won"]``: the step on which every enemy died while an ally lives (both teams dying in the
+same step is a draw: terminated, not won). Terminated when a team is dead; truncated at ``max_steps``.
+
+**Observation** of agent ``i`` (zeros when dead; distances / offsets divided by its sight range, hp
+and shields as fractions of their maxima, type = one-hot of the race's 3 types)::
+
+    own (10):                hp, shield, cooldown / weapon cooldown (medivac: energy / 200), type (3),
+                             legal moves N / S / E / W (4)
+    per enemy (10 each):     visible, attackable, distance, dx, dy, hp, shield, type (3)
+    per other ally (9 each): visible, distance, dx, dy, hp, shield, type (3)
+
+A unit is visible when alive and its centre is within sight of agent ``i``'s centre.
+``global_state`` (critic): per unit, allies then enemies, ``x / 32``, ``y / 32``, hp, shield,
+cooldown fraction (medivac: energy / 200), type (3), alive; then every ally's last action one-hot
+(``N x A``) and the fraction of the episode left.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, Tuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from envs.core import MultiAgentEnv
+from envs.smac import units as U
+
+MAP_SIZE = 32.0
+STEP_SECONDS = 8.0 / 22.4
+NOOP, STOP, FIRST_MOVE, FIRST_TARGET = 0, 1, 2, 6
+# move actions 2..5: N, S, E, W
+MOVES = np.array([[0.0, 1.0], [0.0, -1.0], [1.0, 0.0], [-1.0, 0.0]], np.float32)
+
+
+@struct.dataclass
+class SMACState:
+    #: ``[U, 2]`` unit positions, allies first
+    pos: jax.Array
+    #: ``[U]`` hit points (0 = dead), shields, weapon cooldown left (s), medivac energy
+    hp: jax.Array
+    shield: jax.Array
+    cooldown: jax.Array
+    energy: jax.Array
+    #: ``[U]`` seconds since the unit last took damage
+    since_damage: jax.Array
+    #: ``[U]`` unit type index into the race's table
+    utype: jax.Array
+    #: ``[N]`` the agents' last executed actions
+    last_action: jax.Array
+    #: enemy hp + shields removed so far, as counted by the reward (capped)
+    damage_credit: jax.Array
+    step: jax.Array
+
+
+class StarCraftLike(MultiAgentEnv):
+    """One race's ``n_units`` vs ``n_enemies`` battle (rules in the module docstring)."""
+
+    continuous = False
+
+    def __init__(self, race: str = "protoss", n_units: int = 5, n_enemies: int = 5, max_steps: int = 200,
+                 substeps: int | None = None):
+        if race not in U.RACES:
+            raise ValueError(f"smac: race must be one of {', '.join(U.RACES)}; got {race!r}")
+        for name, value in (("n_units", n_units), ("n_enemies", n_enemies), ("max_steps", max_steps)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"smac: {name} must be an int >= 1; got {value!r}")
+        t = U.table(race)
+        fewest = int(math.ceil(float(np.max(t["speed"])) * STEP_SECONDS / float(np.min(t["radius"]))))
+        if substeps is None:
+            substeps = fewest
+        if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
+            raise ValueError(f"smac: substeps must be an int >= 1; got {substeps!r}")
+        self.race, self.types = race, U.RACES[race]
+        self.name = f"{race}_{n_units}v{n_enemies}"
+        self.n_units, self.n_enemies = int(n_units), int(n_enemies)
+        self.num_agents = self.n_units
+        self.n_all = self.n_units + self.n_enemies
+        self.max_steps = int(max_steps)
+        self.substeps = int(substeps)
+        self.dt = STEP_SECONDS / self.substeps
+        self.t = {k: jnp.asarray(v) for k, v in t.items()}
+        self.n_targets = max(self.n_units, self.n_enemies)
+        self.n_actions = FIRST_TARGET + self.n_targets
+        self.own_dim, self.enemy_dim, self.ally_dim = 10, 10, 9
+        obs_dim = self.own_dim + self.enemy_dim * self.n_enemies + self.ally_dim * (self.n_units - 1)
+        self.obs_dims = (obs_dim,) * self.n_units
+        self.action_dims = (self.n_actions,) * self.n_units
+        self.agent_names = tuple(f"ally_{i}" for i in range(self.n_units))
+        self.team = np.array([0] * self.n_units + [1] * self.n_enemies)
+        self._others = np.array([[j for j in range(self.n_units) if j != i] for i in range(self.n_units)],
+                                np.int32).reshape(self.n_units, self.n_units - 1)
+
+    # ---- metadata -----------------------------------------------------------------------------
+    @property
+    def global_state_dim(self) -> int:
+        return 9 * self.n_all + self.n_units * self.n_actions + 1
+
+    def of(self, key: str, state: SMACState) -> jax.Array:
+        """Per-unit value of the unit table's ``key`` (``[U]``)."""
+        return self.t[key][state.utype]
+
+    # ---- reset --------------------------------------------------------------------------------
+    def _composition(self, key: jax.Array, n: int) -> jax.Array:
+        k_type, k_fix = jax.random.split(key)
+        utype = jax.random.choice(k_type, 3, (n,), p=jnp.asarray(U.TYPE_PROBS)).astype(jnp.int32)
+        if self.race == "terran":   # never a team of medivacs only
+            fix = jax.random.bernoulli(k_fix).astype(jnp.int32)
+            utype = utype.at[0].set(jnp.where(jnp.all(utype == 2), fix, utype[0]))
+        return utype
+
+    def _positions(self, key: jax.Array) -> jax.Array:
+        n, m = self.n_units, self.n_enemies
+        k_mode, k_ally, k_enemy, k_c, k_g, k_perm, k_d, k_j = jax.random.split(key, 8)
+        # reflect: allies in the left half, enemies mirrored (enemies beyond N reuse ally points)
+        ally = jax.random.uniform(k_ally, (n, 2), minval=jnp.array([0.0, 0.0]), maxval=jnp.array([16.0, 32.0]))
+        extra = jax.random.uniform(k_enemy, (max(m - n, 0), 2), minval=jnp.array([0.0, 0.0]),
+                                   maxval=jnp.array([16.0, 32.0]))
+        src = jnp.concatenate([ally, extra])[:m]
+        reflect = jnp.concatenate([ally, jnp.stack([MAP_SIZE - src[:, 0], src[:, 1]], -1)])
+        # surrounded: allies at the centre, enemies in groups on distinct diagonals
+        centre = jnp.full((2,), MAP_SIZE / 2)
+        ally_c = centre + jax.random.uniform(k_c, (n, 2), minval=-1.0, maxval=1.0)
+        n_groups = jax.random.randint(k_g, (), 1, min(4, m) + 1)
+        diagonals = jnp.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]]) / math.sqrt(2.0)
+        k_dg, k_as = jax.random.split(k_perm)
+        diag = jax.random.permutation(k_dg, diagonals)
+        group = jax.random.permutation(k_as, m) % n_groups          # every group gets a unit
+        dist = jax.random.uniform(k_d, (), minval=6.0, maxval=9.0)
+        enemy_c = centre + diag[group] * dist + jax.random.uniform(k_j, (m, 2), minval=-1.0, maxval=1.0)
+        surround = jnp.concatenate([ally_c, enemy_c])
+        pos = jnp.where(jax.random.bernoulli(k_mode), reflect, surround)
+        return jnp.clip(pos, 0.0, MAP_SIZE)
+
+    def reset(self, key: jax.Array) -> Tuple[jax.Array, SMACState]:
+        k_ally, k_enemy, k_pos, k_cd = jax.random.split(key, 4)
+        ally = self._composition(k_ally, self.n_units)
+        if self.n_enemies == self.n_units:
+            enemy = ally
+        else:
+            enemy = self._composition(k_enemy, self.n_enemies)
+        utype = jnp.concatenate([ally, enemy])
+        t = self.t
+        zeros = jnp.zeros((self.n_all,), jnp.float32)
+        state = SMACState(
+            pos=self._positions(k_pos), hp=t["hp"][utype], shield=t["shield"][utype],
+            cooldown=jax.random.uniform(k_cd, (self.n_all,)) * t["cooldown"][utype],
+            energy=jnp.where(t["healer"][utype], U.ENERGY_START, 0.0).astype(jnp.float32),
+            since_damage=zeros, utype=utype, last_action=jnp.zeros((self.n_units,), jnp.int32),
+            damage_credit=jnp.zeros((), jnp.float32), step=jnp.zeros((), jnp.int32))
+        return self.observe(state), state
+
+    # ---- geometry -----------------------------------------------------------------------------
+    def _geometry(self, state: SMACState):
+        """Centre distances ``[U, U]`` and edge distances ``[U, U]``."""
+        d = jnp.sqrt(jnp.sum(jnp.square(state.pos[:, None, :] - state.pos[None]), -1) + 1e-12)
+        r = self.of("radius", state)
+        return d, d - r[:, None] - r[None, :]
+
+    def _heal_target_ok(self, state: SMACState) -> jax.Array:
+        """``[U, U]``: unit v may be healed by unit u now (ignoring range)."""
+        alive = state.hp > 0
+        same = self.team[:, None] == self.team[None, :]
+        damaged = state.hp < self.of("hp", state)
+        ok = alive[None] & self.of("bio", state)[None] & damaged[None] & jnp.asarray(same)
+        return ok & (self.of("healer", state) & (state.energy > 0) & alive)[:, None]
+
+    # ---- legal actions ------------------------------------------------------------------------
+    def avail_actions(self, state: SMACState) -> jax.Array:
+        n, m = self.n_units, self.n_enemies
+        alive = state.hp[:n] > 0
+        _, edge = self._geometry(state)
+        rng = self.of("range", state)[:n]
+        healer = self.of("healer", state)[:n]
+        step = (self.of("speed", state)[:n] * STEP_SECONDS)[:, None, None]
+        dest = state.pos[:n, None, :] + jnp.asarray(MOVES)[None] * step            # [N, 4, 2]
+        moves = jnp.all((dest >= 0.0) & (dest <= MAP_SIZE), -1)
+        enemy_alive = state.hp[n:] > 0
+        attack = ~healer[:, None] & enemy_alive[None] & (edge[:n, n:] <= rng[:, None] + U.RANGE_SLACK)          # [N, M]
+        heal = self._heal_target_ok(state)[:n, :n] & (edge[:n, :n] <= rng[:, None] + U.RANGE_SLACK) & ~jnp.eye(n, dtype=bool)
+        attack = jnp.pad(attack, ((0, 0), (0, self.n_targets - m)))
+        heal = jnp.pad(heal, ((0, 0), (0, self.n_targets - n)))
+        targets = jnp.where(healer[:, None], heal, attack)
+        live = jnp.concatenate([jnp.zeros((n, 1), bool), jnp.ones((n, 1), bool), moves, targets], 1)
+        dead = jnp.zeros((n, self.n_actions), bool).at[:, NOOP].set(True)
+        return jnp.where(alive[:, None], live & alive[:, None], dead)
+
+    # ---- orders -------------------------------------------------------------------------------
+    def _orders_from_actions(self, state: SMACState, actions: jax.Array):
+        """Legal actions -> (executed actions [N], target [U] (-1 none), move [U, 2])."""
+        n = self.n_units
+        avail = self.avail_actions(state)
+        alive = state.hp[:n] > 0
+        legal = jnp.take_along_axis(avail, actions[:, None], 1)[:, 0]
+        act = jnp.where(alive, jnp.where(legal, actions, STOP), NOOP)
+        healer = self.of("healer", state)[:n]
+        j = act - FIRST_TARGET
+        target = jnp.where(act >= FIRST_TARGET, jnp.where(healer, j, n + j), -1)
+        is_move = (act >= FIRST_MOVE) & (act < FIRST_TARGET)
+        direction = jnp.asarray(MOVES)[jnp.clip(act - FIRST_MOVE, 0, 3)]
+        move = jnp.where(is_move[:, None], direction * (self.of("speed", state)[:n] * self.dt)[:, None], 0.0)
+        pad_t = jnp.full((self.n_enemies,), -1, jnp.int32)
+        pad_m = jnp.zeros((self.n_enemies, 2), jnp.float32)
+        return act, jnp.concatenate([target.astype(jnp.int32), pad_t]), jnp.concatenate([move, pad_m])
+
+    def _toward(self, state: SMACState, point: jax.Array, ok: jax.Array) -> jax.Array:
+        """``[U, 2]`` displacement of one sub-step toward ``point [U, 2]`` (never past it)."""
+        delta = point - state.pos
+        d = jnp.sqrt(jnp.sum(jnp.square(delta), -1) + 1e-12)
+        step = jnp.minimum(self.of("speed", state) * self.dt, d)
+        return jnp.where(ok[:, None], delta / d[:, None] * step[:, None], 0.0)
+
+    def scripted_orders(self, state: SMACState, team: int):
+        """The built-in opponent's orders for the units of ``team`` (0 allies, 1 enemies): target [U]
+        (-1 for none and for the other team's units) and move [U, 2]."""
+        target, move = self._scripted_all(state)
+        mine = jnp.asarray(self.team == team)
+        return jnp.where(mine, target, -1), jnp.where(mine[:, None], move, 0.0)
+
+    def _scripted_all(self, state: SMACState):
+        """The script's orders for every unit of both teams at once (-1 / 0 for the dead)."""
+        team = jnp.asarray(self.team)
+        mine = team[:, None] == team[None, :]        # [U, V]: v is on u's team
+        foe = ~mine
+        alive = state.hp > 0
+        d, edge = self._geometry(state)
+        healer = self.of("healer", state)
+        big = jnp.float32(1e9)
+        # attackers: closest living foe in range; else closest visible foe; else the foes' centre
+        foe_alive = foe & alive[None]
+        in_range = foe_alive & (edge <= self.of("range", state)[:, None] + U.RANGE_SLACK)
+        target = jnp.argmin(jnp.where(in_range, d, big), axis=1)
+        has_target = jnp.any(in_range, axis=1)
+        visible = foe_alive & (d <= self.of("sight", state)[:, None])
+        closest = jnp.argmin(jnp.where(visible, d, big), axis=1)
+        n_foe = jnp.maximum(jnp.sum(foe_alive, axis=1), 1)
+        foe_centre = (foe_alive.astype(jnp.float32) @ state.pos) / n_foe[:, None]
+        goal = jnp.where(jnp.any(visible, axis=1)[:, None], state.pos[closest], foe_centre)
+        attacker_move = self._toward(state, goal, jnp.any(foe_alive, axis=1) & ~has_target)
+        # healers: most damaged healable teammate in range; else the army's centre
+        healable = self._heal_target_ok(state) & (edge <= self.of("range", state)[:, None] + U.RANGE_SLACK)
+        frac = state.hp / self.of("hp", state)
+        heal_target = jnp.argmin(jnp.where(healable, frac[None], big), axis=1)
+        has_heal = jnp.any(healable, axis=1)
+        army = mine & (alive & ~healer)[None]
+        n_army = jnp.sum(army, axis=1)
+        army_centre = (army.astype(jnp.float32) @ state.pos) / jnp.maximum(n_army, 1)[:, None]
+        far = jnp.sqrt(jnp.sum(jnp.square(army_centre - state.pos), -1)) > 1.0
+        healer_move = self._toward(state, army_centre, (n_army > 0) & ~has_heal & far)
+        target = jnp.where(healer, jnp.where(has_heal, heal_target, -1), jnp.where(has_target, target, -1))
+        move = jnp.where(healer[:, None], healer_move, attacker_move)
+        return jnp.where(alive, target, -1).astype(jnp.int32), jnp.where(alive[:, None], move, 0.0)
+
+    # ---- the combat sub-step --------------------------------------------------------------------
+    def _hits(self, state: SMACState, fire: jax.Array, target: jax.Array):
+        """Damage of this sub-step's attacks: (shield loss [U], hp loss [U], hit [U] bool)."""
+        n_all = self.n_all
+        t = jnp.clip(target, 0, n_all - 1)
+        _, edge = self._geometry(state)
+        alive = state.hp > 0
+        primary = fire[:, None] & (jnp.arange(n_all)[None] == t[:, None])                          # [S, V]
+        team = jnp.asarray(self.team)
+        splash_zone = (edge[t] <= U.SPLASH_RADIUS) & (team[None] == team[t][:, None]) & alive[None]
+        splash = (fire & self.of("splash", state))[:, None] & splash_zone & ~primary
+        struck = primary | splash
+        raw = self.of("damage", state)[:, None] + self.t["bonus_table"][state.utype[:, None], state.utype[None]]
+        hits = jnp.where(struck, self.of("hits", state)[:, None], 0).astype(jnp.float32)          # [S, V]
+        before = jnp.cumsum(raw * hits, axis=0) - raw * hits      # raw damage of earlier shooters on v
+        armour = self.of("armour", state)[None]
+        hp_loss = jnp.zeros((n_all,), jnp.float32)
+        for k in range(int(np.max(np.asarray(self.t["hits"])))):   # each shooter's k-th hit
+            landed = hits > k
+            absorbed = jnp.clip(state.shield[None] - before - k * raw, 0.0, raw)
+            through = raw - absorbed
+            dmg = jnp.where(through > 0, jnp.maximum(through - armour, U.MIN_DAMAGE), 0.0)
+            hp_loss = hp_loss + jnp.sum(jnp.where(landed, dmg, 0.0), axis=0)
+        shield_loss = jnp.minimum(state.shield, jnp.sum(raw * hits, axis=0))
+        return shield_loss, hp_loss, jnp.any(struck, axis=0)
+
+    def _substep(self, state: SMACState, target: jax.Array, move: jax.Array):
+        """One sub-step with orders ``target [U]`` / ``move [U, 2]``. Returns (state, enemy damage
+        credit, enemies killed)."""
+        n, n_all, dt = self.n_units, self.n_all, self.dt
+        alive = state.hp > 0
+        d, edge = self._geometry(state)
+        healer = self.of("healer", state)
+        t = jnp.clip(target, 0, n_all - 1)
+        heal_ok = jnp.take_along_axis(self._heal_target_ok(state), t[:, None], 1)[:, 0]
+        valid = (target >= 0) & alive & alive[t] & jnp.where(healer, heal_ok, True)
+        gap = jnp.take_along_axis(edge, t[:, None], 1)[:, 0]
+        rng = self.of("range", state)
+        in_range = valid & (gap <= rng + U.RANGE_SLACK)
+        cooldown = jnp.maximum(state.cooldown - dt, 0.0)
+        fire = in_range & ~healer & (cooldown <= 0.0)
+        shield_loss, hp_loss, struck = self._hits(state, fire, target)
+        # heals, computed from the state at the start of the sub-step
+        max_hp = self.of("hp", state)
+        heal_by = jnp.where(in_range & healer,
+                            jnp.minimum(jnp.minimum(U.HEAL_RATE * dt, state.energy / U.ENERGY_PER_HP),
+                                        max_hp[t] - state.hp[t]), 0.0)
+        heal_in = jnp.zeros((n_all,), jnp.float32).at[t].add(heal_by)
+        hp_after = state.hp - hp_loss
+        died = alive & (hp_after <= 0.0)
+        hp = jnp.where(died | ~alive, 0.0, jnp.minimum(hp_after + heal_in, max_hp))
+        shield = jnp.where(hp > 0, state.shield - shield_loss, 0.0)
+        removed = shield_loss + jnp.minimum(hp_loss, state.hp)
+        enemy = jnp.asarray(self.team == 1)
+        credit = jnp.sum(jnp.where(enemy & alive, removed, 0.0))
+        kills = jnp.sum(enemy & died)
+        # movement: chase a valid target out of range, else the move order; holders and the dead stay
+        chase_step = jnp.minimum(self.of("speed", state) * dt, jnp.maximum(gap - rng, 0.0))
+        toward = state.pos[t] - state.pos
+        chase = toward / jnp.maximum(d[jnp.arange(n_all), t], 1e-6)[:, None] * chase_step[:, None]
+        disp = jnp.where((valid & ~in_range)[:, None], chase, jnp.where((target >= 0)[:, None], 0.0, move))
+        moving = (hp > 0) & ~in_range
+        pos = jnp.clip(state.pos + jnp.where(moving[:, None], disp, 0.0), 0.0, MAP_SIZE)
+        # regeneration and cooldowns
+        since = jnp.where(struck, 0.0, state.since_damage + dt)
+        max_shield = self.of("shield", state)
+        shield = jnp.where((hp > 0) & (since >= U.SHIELD_DELAY), jnp.minimum(shield + U.SHIELD_REGEN * dt, max_shield),
+                           shield)
+        energy = state.energy - heal_by * U.ENERGY_PER_HP
+        energy = jnp.where(healer & (hp > 0), jnp.minimum(energy + U.ENERGY_REGEN * dt, U.ENERGY_MAX), energy)
+        cooldown = jnp.where(fire, self.of("cooldown", state), cooldown)
+        state = state.replace(pos=pos, hp=hp, shield=shield, cooldown=cooldown, energy=energy, since_damage=since)
+        return state, credit, kills
+
+    def _advance(self, state: SMACState, ally_orders: Callable[[SMACState, jax.Array], Tuple[jax.Array, jax.Array]]):
+        """All sub-steps of one step; the enemies follow the script, the allies
+        ``ally_orders(state, script_target)`` (``script_target [U]``: the script's targets this sub-step)."""
+        enemy = jnp.asarray(self.team == 1)
+
+        def body(carry, _):
+            st, credit, kills = carry
+            s_target, s_move = self._scripted_all(st)
+            a_target, a_move = ally_orders(st, s_target)
+            target = jnp.where(enemy, s_target, a_target)
+            move = jnp.where(enemy[:, None], s_move, a_move)
+            st, c, k = self._substep(st, target, move)
+            return (st, credit + c, kills + k), None
+
+        (state, credit, kills), _ = jax.lax.scan(body, (state, jnp.zeros(()), jnp.zeros((), jnp.int32)), None,
+                                                 self.substeps)
+        return state, credit, kills
+
+    def _finish(self, state: SMACState, credit: jax.Array, kills: jax.Array):
+        n = self.n_units
+        enemy_max = jnp.sum(self.of("hp", state)[n:] + self.of("shield", state)[n:])
+        new_credit = jnp.minimum(state.damage_credit + credit, enemy_max)
+        allies_dead = ~jnp.any(state.hp[:n] > 0)
+        enemies_dead = ~jnp.any(state.hp[n:] > 0)
+        won = enemies_dead & ~allies_dead
+        max_return = enemy_max + 10.0 * self.n_enemies + 200.0
+        team = (new_credit - state.damage_credit + 10.0 * kills + 200.0 * won) * (20.0 / max_return)
+        state = state.replace(damage_credit=new_credit, step=state.step + 1)
+        over = allies_dead | enemies_dead
+        terminated = jnp.full((n,), over)
+        truncated = jnp.full((n,), (state.step >= self.max_steps) & ~over)
+        reward = jnp.full((n,), team, jnp.float32)
+        return self.observe(state), state, reward, terminated, truncated, {"won": won}
+
+    def step(self, key: jax.Array, state: SMACState, actions: jax.Array):
+        del key  # the dynamics are deterministic given the state
+        act, target, move = self._orders_from_actions(state, self.check_actions(actions))
+        attack = target >= self.n_units          # attack orders (heal targets are allies)
+
+        def orders(st, script_target):
+            # an attack order whose target died passes to the closest living enemy in range
+            lost = attack & ~(st.hp[jnp.clip(target, 0, self.n_all - 1)] > 0)
+            return jnp.where(lost, script_target, target), move
+
+        state, credit, kills = self._advance(state.replace(last_action=act), orders)
+        return self._finish(state, credit, kills)
+
+    def mirror_step(self, key: jax.Array, state: SMACState):
+        """A step in which the allies follow the opponent's script too (the mirror match)."""
+        del key
+        state, credit, kills = self._advance(state, lambda st, script_target: self._scripted_all(st))
+        return self._finish(state, credit, kills)
+
+    def sample_actions(self, key: jax.Array) -> jax.Array:
+        """Uniform random actions (legal or not: illegal ones execute as stop)."""
+        return jax.random.randint(key, (self.num_agents,), 0, self.n_actions, jnp.int32)
+
+    # ---- observations -------------------------------------------------------------------------
+    def _unit_features(self, state: SMACState):
+        hp = state.hp / self.of("hp", state)
+        max_shield = self.of("shield", state)
+        shield = jnp.where(max_shield > 0, state.shield / jnp.maximum(max_shield, 1e-6), 0.0)
+        cd = jnp.where(self.of("healer", state), state.energy / U.ENERGY_MAX,
+                       state.cooldown / jnp.maximum(self.of("cooldown", state), 1e-6))
+        onehot = jax.nn.one_hot(state.utype, 3)
+        return hp, shield, cd, onehot
+
+    def observe(self, state: SMACState) -> jax.Array:
+        n = self.n_units
+        alive = state.hp > 0
+        hp, shield, cd, onehot = self._unit_features(state)
+        d, _ = self._geometry(state)
+        sight = self.of("sight", state)[:n, None]
+        avail = self.avail_actions(state)
+        own = jnp.concatenate([hp[:n, None], shield[:n, None], cd[:n, None], onehot[:n],
+                               avail[:, FIRST_MOVE:FIRST_TARGET].astype(jnp.float32)], 1)
+
+        def others(idx):   # idx [N, K] unit indices -> [N, K, 8] visible, dist, dx, dy, hp, shield, type
+            dd = jnp.take_along_axis(d[:n], idx, 1)
+            vis = alive[idx] & (dd <= sight)
+            rel = (state.pos[idx] - state.pos[:n, None, :]) / sight[..., None]
+            f = jnp.concatenate([vis[..., None], (dd / sight)[..., None], rel, hp[idx][..., None],
+                                 shield[idx][..., None], onehot[idx]], -1)
+            return jnp.where(vis[..., None], f, 0.0), vis
+
+        enemy_idx = jnp.broadcast_to(jnp.arange(n, self.n_all), (n, self.n_enemies))
+        enemy, vis = others(enemy_idx)
+        attackable = avail[:, FIRST_TARGET:FIRST_TARGET + self.n_enemies] & ~self.of("healer", state)[:n, None]
+        enemy = jnp.concatenate([enemy[..., :1], (attackable & vis)[..., None].astype(jnp.float32), enemy[..., 1:]], -1)
+        ally, _ = others(jnp.asarray(self._others))
+        obs = jnp.concatenate([own, enemy.reshape(n, -1), ally.reshape(n, -1)], 1)
+        return jnp.where(alive[:n, None], obs, 0.0).astype(jnp.float32)
+
+    def global_state(self, state: SMACState) -> jax.Array:
+        hp, shield, cd, onehot = self._unit_features(state)
+        alive = (state.hp > 0).astype(jnp.float32)
+        per_unit = jnp.concatenate([state.pos / MAP_SIZE, hp[:, None], shield[:, None], cd[:, None], onehot,
+                                    alive[:, None]], 1)
+        last = jax.nn.one_hot(state.last_action, self.n_actions)
+        time_left = jnp.reshape(1.0 - state.step / self.max_steps, (1,))
+        return jnp.concatenate([per_unit.reshape(-1), last.reshape(-1), time_left]).astype(jnp.float32)
+
+    # ---- rendering ------------------------------------------------------------------------------
+    def draw(self, ax: Any, state: SMACState) -> None:
+        """One matplotlib frame (used by envs.render): units by type and team, hp / shield bars,
+        attack and heal lines of the last orders."""
+        from envs.smac.draw import draw_smac
+        draw_smac(self, ax, state)
