@@ -5,6 +5,10 @@ largest agent's size, see ``obs_mask``), rewards ``[N]``, flags ``[N]`` bools, a
 ``[N, action_dim]`` floats (continuous) or ``[N]`` ints (discrete). Heterogeneous agents are
 described by the static tuples ``obs_dims`` / ``action_dims``; the masks derived from them tell the
 trainer which entries of the padded arrays are real.
+
+Environments whose legal actions change every step (discrete; the StarCraft-like maps) also define
+``avail_actions(state) -> [N, action_dim]`` bools; the trainer detects the method (``hasattr``) and
+then samples, scores and evaluates over the legal actions only. Without it nothing changes.
 """
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
-"""What the experiment scripts (learning_check, sar_study, mamujoco_study) share: one-line argument
-errors, the ``--steps`` / ``--seeds`` checks, one training run summarised as a row (final
-deterministic-evaluation value over seeds with its 95% CI, the curve, timing), mean ± 95% CI curve
-panels and atomic JSON output.
+"""What the experiment scripts (learning_check, sar_study, mamujoco_study, mpe_table1, smac_table2)
+share: one-line argument errors, the ``--steps`` / ``--seeds`` checks, one training run summarised as
+a row (final deterministic-evaluation value over seeds with its 95% CI, the curves, timing), mean ±
+95% CI curve panels, atomic JSON output and the PEM-variant-vs-base comparisons of the tables.
 
 A script imports it as a sibling module (its own directory is first on ``sys.path``) before it
 imports jax or pemjax, so that ``single_threaded_eigen`` can set ``XLA_FLAGS`` first: nothing here
@@ -15,7 +15,7 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import Any, Callable, Dict
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -91,9 +91,10 @@ def make_configs(a: argparse.Namespace, config_for: Callable, fail: Callable[[st
         fail(str(e))
 
 
-def train_row(cfg, runs_root: Path, progress: bool, curve_key: str) -> Dict[str, Any]:
+def train_row(cfg, runs_root: Path, progress: bool, curve_key: str, extra_curves: tuple = ()) -> Dict[str, Any]:
     """One ``run_training`` call (all seeds at once) summarised: the final value of the eval metric
-    ``curve_key`` (mean, 95% CI, per seed), its curve ``[seeds, evals]`` and the run's timing."""
+    ``curve_key`` (mean, 95% CI, per seed), its curve ``[seeds, evals]`` (and those of the eval
+    metrics ``extra_curves``) and the run's timing."""
     from pemjax.runner import run_training
     from pemjax.stats import mean_ci95
 
@@ -108,7 +109,8 @@ def train_row(cfg, runs_root: Path, progress: bool, curve_key: str) -> Dict[str,
             "wall_s": wall, "compile_s": s["compile_time_s"], "steps_per_second": s["steps_per_second"],
             "run_dir": str(res["run_dir"]),
             "curve_env_steps": [int(v) for v in np.asarray(ev["env_steps"])[0]],
-            f"curve_{curve_key}": curve.tolist()}
+            f"curve_{curve_key}": curve.tolist(),
+            **{f"curve_{k}": np.asarray(ev[k]).tolist() for k in extra_curves}}
 
 
 def plot_mean_ci(ax, row: Dict[str, Any], curve_key: str) -> None:
@@ -159,3 +161,32 @@ def previous_rows(path: Path, a: argparse.Namespace, fail: Callable[[str], None]
         fail(f"--resume: {path} was made with {made}, not {' / '.join(str(getattr(a, k)) for k in keys)}; "
              f"give those or drop --resume")
     return rows
+
+
+def pem_comparisons(finals: Dict[Tuple[str, str], np.ndarray], envs: Sequence[str],
+                    paper: Optional[Dict[str, Dict[str, tuple]]] = None) -> List[Dict[str, Any]]:
+    """For every algorithm X with a PEM variant among ``finals`` (``{(env, algo): per-seed finals}``):
+    P(PEM+X's final > X's) with its stratified-bootstrap 95% CI and the difference of the mean
+    finals, per env and over all of ``envs`` that have both (stratified); with ``paper`` (``{env:
+    {algo: (final, ...)}}``) also the paper's difference of finals."""
+    from pemjax.stats import probability_of_improvement_ci
+
+    algos = {a for _, a in finals}
+    out = []
+    for base in sorted(a for a in algos if not a.startswith("pem_") and "pem_" + a in algos):
+        have = [e for e in envs if (e, base) in finals and (e, "pem_" + base) in finals]
+        for scope in have + (["both"] if len(have) > 1 else []):
+            use = have if scope == "both" else [scope]
+            n = min(min(len(finals[(e, base)]), len(finals[(e, "pem_" + base)])) for e in use)
+            x = np.stack([np.asarray(finals[(e, "pem_" + base)], np.float64)[:n] for e in use], axis=1)
+            y = np.stack([np.asarray(finals[(e, base)], np.float64)[:n] for e in use], axis=1)
+            p, (lo, hi) = probability_of_improvement_ci(x, y)
+            row = {"pem": "pem_" + base, "base": base, "env": scope, "p": p, "ci95": [lo, hi], "seeds": n,
+                   "final_diff": float(x.mean() - y.mean())}
+            if paper is not None:
+                ref = [paper[e]["pem_" + base][0] - paper[e][base][0] for e in use
+                       if base in paper.get(e, {}) and "pem_" + base in paper.get(e, {})]
+                row["paper_final_diff"] = float(np.mean(ref)) if ref else None
+            out.append(row)
+    return out
+

@@ -40,7 +40,7 @@ if __name__ == "__main__":
 from pemjax.atomic import write_json  # noqa: E402
 from pemjax.cliutil import OneLineParser, failer  # noqa: E402
 from pemjax.config import load_config  # noqa: E402
-from pemjax.stats import iqm_ci, mean_ci95, probability_of_improvement_ci  # noqa: E402
+from pemjax.stats import iqm_ci, mean_ci95  # noqa: E402
 
 ENVS = ("spread", "reference")
 #: the paper's Table 1 (Final, Mean, Std) on PettingZoo 1.22's simple_spread_v2 / simple_reference_v2,
@@ -113,18 +113,7 @@ def results_table(rows: Sequence[Dict[str, Any]], version: str) -> str:
 def pem_comparisons(rows: Sequence[Dict[str, Any]]) -> List[Dict[str, Any]]:
     """P(PEM+X's Final > X's) with its bootstrap CI, per env and stratified over the envs both have."""
     finals = {(r["env"], r["algo"]): np.asarray(r["curve_eval_return"], np.float64)[:, -1] for r in rows}
-    algos = {a for _, a in finals}
-    out = []
-    for base in sorted(a for a in algos if not a.startswith("pem_") and "pem_" + a in algos):
-        envs = [e for e in ENVS if (e, base) in finals and (e, "pem_" + base) in finals]
-        for scope in envs + (["both"] if len(envs) > 1 else []):
-            use = envs if scope == "both" else [scope]
-            n = min(min(len(finals[(e, base)]), len(finals[(e, "pem_" + base)])) for e in use)
-            x = np.stack([finals[(e, "pem_" + base)][:n] for e in use], axis=1)
-            y = np.stack([finals[(e, base)][:n] for e in use], axis=1)
-            p, (lo, hi) = probability_of_improvement_ci(x, y)
-            out.append({"pem": "pem_" + base, "base": base, "env": scope, "p": p, "ci95": [lo, hi], "seeds": n})
-    return out
+    return _study.pem_comparisons(finals, ENVS)
 
 
 def comparisons_table(comps: Sequence[Dict[str, Any]]) -> str:

@@ -5,8 +5,8 @@ nearly all of its time. It therefore compiles with ``JAX_DISABLE_MOST_OPTIMIZATI
 older CPU fusion code generator (``--xla_cpu_use_fusion_emitters=false``): the same programs,
 compiled about 4x faster (a tiny training run: 14 s -> 3 s); the numbers can differ in the last
 bits from a default build, never the semantics. Both are inherited by the tests' subprocesses;
-the reliability tests, whose bitwise promises are about production runs, restore the defaults for
-theirs. Set ``PEMJAX_TEST_XLA_DEFAULTS=1`` to run the whole suite with XLA's defaults.
+the on-policy reliability tests, whose bitwise promises are about production runs, restore the
+defaults for theirs (the off-policy SIGKILL test, about the replay buffer's state, keeps the fast ones). Set ``PEMJAX_TEST_XLA_DEFAULTS=1`` to run the whole suite with XLA's defaults.
 
 Tests whose time goes into running long rollouts rather than compiling them (the environment
 fuzzing) are marked ``optimized`` and compile at the default level.
@@ -49,10 +49,12 @@ sys.exit(main(sys.argv[2:], events=[kill]))
 """
 
 
-def start_cli(argv, cache: Path, kill: str = "") -> subprocess.Popen:
-    """Start ``pemjax.cli.main(argv)`` in its own process at XLA's production settings, sharing the
-    persistent compilation cache ``cache`` (``.communicate()`` waits for it)."""
-    env = {**production_env(), "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(cache),
+def start_cli(argv, cache: Path, kill: str = "", production: bool = True) -> subprocess.Popen:
+    """Start ``pemjax.cli.main(argv)`` in its own process at XLA's production settings (or, with
+    ``production=False``, the suite's fast-compiling ones), sharing the persistent compilation cache
+    ``cache`` (``.communicate()`` waits for it)."""
+    env = {**(production_env() if production else os.environ), "JAX_PLATFORMS": "cpu",
+           "JAX_COMPILATION_CACHE_DIR": str(cache),
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
     return subprocess.Popen([sys.executable, "-c", KILLABLE_CLI, kill, *map(str, argv)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)

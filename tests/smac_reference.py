@@ -182,13 +182,15 @@ def avail_actions(race, pos, hp, energy, utype, n_units, n_enemies) -> np.ndarra
             x = float(pos[i][0]) + dx * ty[i].speed * STEP_SECONDS
             y = float(pos[i][1]) + dy * ty[i].speed * STEP_SECONDS
             out[i, FIRST_MOVE + k] = 0.0 <= x <= MAP_SIZE and 0.0 <= y <= MAP_SIZE
+        def reach(v):   # SMAC's shooting range between centres, or the unit's own range edge to edge
+            return centre_dist(pos, i, v) <= U.SHOOT_RANGE or edge_dist(pos, ty, i, v) <= ty[i].range + U.RANGE_SLACK
+
         if ty[i].healer:
             for j in range(n_units):
-                out[i, FIRST_TARGET + j] = (can_heal(ty, tm, hp, energy, i, j)
-                                            and edge_dist(pos, ty, i, j) <= ty[i].range + U.RANGE_SLACK)
+                out[i, FIRST_TARGET + j] = can_heal(ty, tm, hp, energy, i, j) and reach(j)
         else:
             for j in range(n_enemies):
-                out[i, FIRST_TARGET + j] = hp[n_units + j] > 0 and edge_dist(pos, ty, i, n_units + j) <= ty[i].range + U.RANGE_SLACK
+                out[i, FIRST_TARGET + j] = hp[n_units + j] > 0 and reach(n_units + j)
     return out
 
 

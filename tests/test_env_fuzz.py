@@ -46,13 +46,17 @@ from envs.wrappers import AutoResetWrapper
 pytestmark = pytest.mark.optimized
 
 B = 8  # parallel environments per rollout
-# variants whose rollout compiles and runs in a few seconds (about 4 s for MPE, 9 s for SAR, CPU
-# time); the rest run under `make test-slow`: sar_swarm-disc (sar_discrete's code at swarm size)
-# and any env not listed, e.g. the brax MA-MuJoCo tasks (minutes of compile each)
-FAST = {"spread-cont", "spread-disc", "reference-cont", "reference-disc", "sar", "sar_discrete", "sar_swarm-cont",
-        "spread-cont-v2", "reference-disc-v2"}
+# variants whose rollout compiles and runs in a few seconds (about 4 s for MPE, 9 s for SAR, 20 s
+# for terran_5v5, CPU time); the rest run under `make test-slow`: sar_swarm (sar's code at swarm
+# size), protoss_5v5 (terran_5v5's code with the other unit table) and any env not listed, e.g. the
+# brax MA-MuJoCo tasks (minutes of compile each)
+FAST = {"spread-cont", "spread-disc", "reference-cont", "reference-disc", "sar", "sar_discrete",
+        "spread-cont-v2", "reference-disc-v2", "terran_5v5"}
+# fast envs whose episodes are cut to SLOW_MAX_STEPS too (a StarCraft-like step costs 4 combat
+# sub-steps; 2.5 episodes of 40 steps still end and auto-reset every copy twice)
+SHORT = {"terran_5v5"}
 # hypothesis examples per env (each runs two rollouts), sized for a few seconds after the compile
-EXAMPLES = {"sar_swarm": 3}
+EXAMPLES = {"sar_swarm": 3, "protoss_5v5": 2, "terran_5v5": 2}
 DEFAULT_EXAMPLES, SLOW_EXAMPLES = 10, 3
 # the slow envs' episodes (1000 brax steps for MA-MuJoCo) are cut to this many steps where the env
 # takes ``max_steps``, so that 2.5 episodes, resets included, stay affordable
@@ -101,7 +105,7 @@ def _case(name: str, continuous: Optional[bool], version: Optional[str] = None) 
     if version is not None:
         kwargs["version"] = version
     fast = name in {tag.split("-")[0] for tag in FAST}
-    if not fast and "max_steps" in valid_kwargs(name):
+    if (not fast or name in SHORT) and "max_steps" in valid_kwargs(name):
         kwargs["max_steps"] = SLOW_MAX_STEPS
     try:
         env = envs.make(name, **kwargs)

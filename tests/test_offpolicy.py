@@ -293,9 +293,11 @@ def test_an_off_policy_sweep_point_equals_a_separate_run_with_that_value():
 
 
 def test_sigkilled_with_a_filled_buffer_and_resumed_is_bitwise(tmp_path):
-    """A real SIGKILL (own process, XLA's production settings) after chunk 3's metrics, before its
-    checkpoint, then resume: params and metrics byte-identical to an uninterrupted run; the buffer
-    had wrapped by then (200 slots, 40 transitions per iteration)."""
+    """A real SIGKILL (own process) after chunk 3's metrics, before its checkpoint, then resume:
+    params and metrics byte-identical to an uninterrupted run; the buffer had wrapped by then (200
+    slots, 40 transitions per iteration). The processes compile at the suite's fast XLA settings:
+    what this adds to tests/test_reliability.py's production-settings chain is the replay buffer's
+    state surviving the kill."""
     over = {**TINY, "checkpoint_every": 2}
     over.pop("total_steps")
     argv = ["train", "--env", "spread", "--algo", "hatd3", "--seeds", "2", "--steps", "480", "--no-progress",
@@ -303,13 +305,14 @@ def test_sigkilled_with_a_filled_buffer_and_resumed_is_bitwise(tmp_path):
     cache = tmp_path / "cache"
     done = {}
     for name, kill in (("a", ""), ("k", "metrics:3")):
-        out, err = (p := start_cli(argv + ["--out", tmp_path / name], cache, kill=kill)).communicate(timeout=900)
+        out, err = (p := start_cli(argv + ["--out", tmp_path / name], cache, kill=kill,
+                                   production=False)).communicate(timeout=900)
         assert p.returncode == (-signal.SIGKILL if kill else 0), err[-3000:]
         (done[name],) = [d for d in (tmp_path / name).iterdir() if d.is_dir()]
     k = done["k"]
     killed_at = sorted({json.loads(l)["iteration"] for l in (k / "metrics.jsonl").read_text().splitlines()})
     assert killed_at == [1, 2, 3, 4, 5, 6] and not (k / "params.msgpack").exists()
-    out, err = (p := start_cli(argv + ["--resume", k], cache)).communicate(timeout=900)
+    out, err = (p := start_cli(argv + ["--resume", k], cache, production=False)).communicate(timeout=900)
     assert p.returncode == 0 and "resumed at iteration 4" in out, err[-3000:]
     a = done["a"]
     assert (a / "params.msgpack").read_bytes() == (k / "params.msgpack").read_bytes()

@@ -4,7 +4,8 @@ good checkpoint intact, damaged run directories give one-line errors, writes are
 
 Training happens in subprocesses (a real SIGKILL needs its own process); one small config, whose
 chunks all have one shape, so each process compiles one chunk. The kill chain shares a persistent
-compilation cache; the two uninterrupted runs compile independently (separate caches).
+compilation cache of its own: the uninterrupted run and the kill chain compile independently, so
+their agreeing bytes also show that two separate compilations give the same results.
 
 Faults are injected through the extension points the host loop and the engine offer, never by
 production code reading a test switch: the kill is an ``events`` callback of ``run_training``

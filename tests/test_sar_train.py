@@ -64,7 +64,8 @@ def _check_eval(ev, cfg, n_victims=6):
     assert np.all(np.isfinite(np.asarray(ev["eval_return"])))
 
 
-@pytest.mark.parametrize("env,algo", [("sar", "pem_happo"), ("sar_discrete", "pem_mappo")])
+@pytest.mark.parametrize("env,algo", [("sar", "pem_happo"), pytest.param("sar_discrete", "pem_mappo",
+                                                                          marks=pytest.mark.slow)])
 def test_run_training_on_sar(env, algo, tmp_path):
     from pemjax.runner import run_training
     # checkpoint_every=0: one chunk, no checkpoints (the runner's own tests cover those)
@@ -84,7 +85,8 @@ def test_run_training_on_sar(env, algo, tmp_path):
     assert s["final_eval_normalized_return_mean"] == pytest.approx(np.mean(finals), abs=1e-6)
 
 
-@pytest.mark.parametrize("env", SAR_ENVS + (pytest.param("sar_swarm", marks=pytest.mark.slow),))
+@pytest.mark.parametrize("env", ("sar_discrete", pytest.param("sar", marks=pytest.mark.slow),
+                                 pytest.param("sar_swarm", marks=pytest.mark.slow)))
 def test_every_algorithm_traces_on_sar(env):
     """The cheap path for the algorithms the runs above do not compile: a training iteration
     (rollout, GAE, actor and critic updates) traces for every algorithm, with per-agent shapes."""

@@ -475,16 +475,23 @@ def test_avail_actions_exact_terran():
     assert not avail_both(T, s3)[1, 6:].any()                           # no energy
     s4 = s.replace(hp=s.hp.at[3].set(0.0))
     assert not avail_both(T, s4)[0, 6:].any()                           # dead enemy
-    s5 = s.replace(pos=s.pos.at[2].set(jnp.array([3.0, 28.0 - 0.75 - 0.375 - 4.1])))
-    assert not avail_both(T, s5)[1, 6:].any()                           # damaged ally out of range
+    s5 = s.replace(pos=s.pos.at[2].set(jnp.array([3.0, 28.0 - 6.2])))
+    assert not avail_both(T, s5)[1, 6:].any()       # damaged ally beyond reach: centres 6.2 apart, edges 5.1 > 4
+    s6 = s.replace(pos=s.pos.at[2].set(jnp.array([3.0, 28.0 - 5.9])))
+    assert avail_both(T, s6)[1, 8]                  # within SMAC's shooting range (6) though beyond heal range 4
 
 
 def test_avail_actions_exact_protoss_melee():
-    """Zealot range 0.1 between edges; moves at the map edge by 4.13 / 3.15 per second."""
+    """A zealot (range 0.1 between edges) may order attacks on enemies whose centres are within SMAC's
+    shooting range 6 (it walks up to them); a colossus on those within its own range 7 between edges
+    (centres 8.4 apart); moves at the map edge by 4.13 / 3.15 per second."""
     s = build(P, [ZEALOT, STALKER, ZEALOT, ZEALOT, ZEALOT, ZEALOT, ZEALOT],
-              pos={0: (10.0, 10.0), 2: (11.05, 10.0), 3: (10.0, 11.15), 1: (31.0, 1.0)})
+              pos={0: (10.0, 10.0), 2: (11.05, 10.0), 3: (10.0, 15.9), 4: (10.0, 16.1), 1: (31.0, 1.0)})
     a = avail_both(P, s)
-    np.testing.assert_array_equal(a[0, 6:], [1, 0, 0, 0, 0])
+    np.testing.assert_array_equal(a[0, 6:], [1, 1, 0, 0, 0])
+    c = build(P, [COLOSSUS, STALKER, ZEALOT, ZEALOT, ZEALOT, ZEALOT, ZEALOT],
+              pos={0: (10.0, 10.0), 2: (18.4, 10.0), 3: (18.6, 10.0), 1: (31.0, 1.0)})
+    np.testing.assert_array_equal(avail_both(P, c)[0, 6:8], [1, 0])   # edges 6.9 <= 7 and 7.1 > 7
     np.testing.assert_array_equal(a[1, 1:6], [1, 1, 0, 0, 1])          # 1.475 step: S and E leave the map
 
 

@@ -31,7 +31,7 @@ def _run(algo, seeds=2, **over):
 @pytest.mark.parametrize("algo,extra", [
     ("pem_happo", {}),
     ("pem_mappo", {"pem": {"mode": "gradient"}, "env_kwargs": {"continuous": False}}),
-    ("haa2c", {"env_kwargs": {"continuous": False}, "eval_every": 4}),
+    pytest.param("haa2c", {"env_kwargs": {"continuous": False}, "eval_every": 4}, marks=pytest.mark.slow),
     ("pem_hatrpo", {}),
 ])
 def test_train_runs_deterministic_and_seeds_differ(algo, extra):

@@ -47,8 +47,12 @@ every sub-step. One sub-step, all units simultaneously, from the state at its st
 unit), 1 stop (stand still, no attack), 2-5 move N (+y) / S (-y) / E (+x) / W (-x), ``6 + j``: attack
 enemy ``j`` — for a medivac: heal ally ``j``. ``avail_actions(state)`` ``[N, A]`` is exact: stop is
 always legal for a living unit, a move unless a full step of it would leave the map, an attack only
-on a living enemy in range, a heal only on a living, damaged, bio ally in range while the medivac has
-energy. An illegal action is executed as stop (a dead unit's as no-op), never as a hit.
+on a living enemy within reach, a heal only on a living, damaged, bio ally within reach while the
+medivac has energy. *Within reach* is SMAC's rule: centres at most ``SHOOT_RANGE`` = 6 apart (or
+within the unit's own range, edge to edge, where that reaches further, as for the colossus); a
+target within reach but beyond the weapon's range is approached (rule 2), as StarCraft does for an
+attack order, which is what lets melee zealots and short-ranged medivacs act with compass moves.
+An illegal action is executed as stop (a dead unit's as no-op), never as a hit.
 
 **Opponent** (inside the step): each enemy attacks the closest ally in range; if none is, it moves
 toward the closest ally within its sight, else toward the centre of the living allies (attack-move:
@@ -71,7 +75,8 @@ and shields as fractions of their maxima, type = one-hot of the race's 3 types):
     per enemy (10 each):     visible, attackable, distance, dx, dy, hp, shield, type (3)
     per other ally (9 each): visible, distance, dx, dy, hp, shield, type (3)
 
-A unit is visible when alive and its centre is within sight of agent ``i``'s centre.
+A unit is visible when alive and its centre is within sight of agent ``i``'s centre; attackable =
+the attack action on it is legal now.
 ``global_state`` (critic): per unit, allies then enemies, ``x / 32``, ``y / 32``, hp, shield,
 cooldown fraction (medivac: energy / 200), type (3), alive; then every ally's last action one-hot
 (``N x A``) and the fraction of the episode left.
@@ -229,18 +234,21 @@ class StarCraftLike(MultiAgentEnv):
         return ok & (self.of("healer", state) & (state.energy > 0) & alive)[:, None]
 
     # ---- legal actions ------------------------------------------------------------------------
-    def avail_actions(self, state: SMACState) -> jax.Array:
+    def avail_actions(self, state: SMACState, geo=None) -> jax.Array:
+        """``[N, A]`` legal actions (``geo``: this state's ``_geometry``, if already computed)."""
         n, m = self.n_units, self.n_enemies
         alive = state.hp[:n] > 0
-        _, edge = self._geometry(state)
+        d, edge = self._geometry(state) if geo is None else geo
         rng = self.of("range", state)[:n]
         healer = self.of("healer", state)[:n]
+        # orderable: within SMAC's shooting range (centres) or within the unit's own range (edges)
+        reach = (d[:n] <= U.SHOOT_RANGE) | (edge[:n] <= rng[:, None] + U.RANGE_SLACK)         # [N, U]
         step = (self.of("speed", state)[:n] * STEP_SECONDS)[:, None, None]
         dest = state.pos[:n, None, :] + jnp.asarray(MOVES)[None] * step            # [N, 4, 2]
         moves = jnp.all((dest >= 0.0) & (dest <= MAP_SIZE), -1)
         enemy_alive = state.hp[n:] > 0
-        attack = ~healer[:, None] & enemy_alive[None] & (edge[:n, n:] <= rng[:, None] + U.RANGE_SLACK)          # [N, M]
-        heal = self._heal_target_ok(state)[:n, :n] & (edge[:n, :n] <= rng[:, None] + U.RANGE_SLACK) & ~jnp.eye(n, dtype=bool)
+        attack = ~healer[:, None] & enemy_alive[None] & reach[:, n:]                              # [N, M]
+        heal = self._heal_target_ok(state)[:n, :n] & reach[:, :n] & ~jnp.eye(n, dtype=bool)
         attack = jnp.pad(attack, ((0, 0), (0, self.n_targets - m)))
         heal = jnp.pad(heal, ((0, 0), (0, self.n_targets - n)))
         targets = jnp.where(healer[:, None], heal, attack)
@@ -280,13 +288,13 @@ class StarCraftLike(MultiAgentEnv):
         mine = jnp.asarray(self.team == team)
         return jnp.where(mine, target, -1), jnp.where(mine[:, None], move, 0.0)
 
-    def _scripted_all(self, state: SMACState):
+    def _scripted_all(self, state: SMACState, geo=None):
         """The script's orders for every unit of both teams at once (-1 / 0 for the dead)."""
         team = jnp.asarray(self.team)
         mine = team[:, None] == team[None, :]        # [U, V]: v is on u's team
         foe = ~mine
         alive = state.hp > 0
-        d, edge = self._geometry(state)
+        d, edge = self._geometry(state) if geo is None else geo
         healer = self.of("healer", state)
         big = jnp.float32(1e9)
         # attackers: closest living foe in range; else closest visible foe; else the foes' centre
@@ -315,15 +323,18 @@ class StarCraftLike(MultiAgentEnv):
         return jnp.where(alive, target, -1).astype(jnp.int32), jnp.where(alive[:, None], move, 0.0)
 
     # ---- the combat sub-step --------------------------------------------------------------------
-    def _hits(self, state: SMACState, fire: jax.Array, target: jax.Array):
+    def _hits(self, state: SMACState, fire: jax.Array, target: jax.Array, edge: jax.Array):
         """Damage of this sub-step's attacks: (shield loss [U], hp loss [U], hit [U] bool)."""
         n_all = self.n_all
         t = jnp.clip(target, 0, n_all - 1)
-        _, edge = self._geometry(state)
         alive = state.hp > 0
-        primary = fire[:, None] & (jnp.arange(n_all)[None] == t[:, None])                          # [S, V]
+        pick = jnp.arange(n_all)[None] == t[:, None]                                             # [S, V] one-hot
+        primary = fire[:, None] & pick
         team = jnp.asarray(self.team)
-        splash_zone = (edge[t] <= U.SPLASH_RADIUS) & (team[None] == team[t][:, None]) & alive[None]
+        # rows of the targets (one-hot products instead of gathers: cheaper under vmap on CPU)
+        target_edge = pick.astype(jnp.float32) @ edge                                            # [S, V]
+        same_team = (pick.astype(jnp.float32) @ (team[:, None] == team[None]).astype(jnp.float32)) > 0.5
+        splash_zone = (target_edge <= U.SPLASH_RADIUS) & same_team & alive[None]
         splash = (fire & self.of("splash", state))[:, None] & splash_zone & ~primary
         struck = primary | splash
         raw = self.of("damage", state)[:, None] + self.t["bonus_table"][state.utype[:, None], state.utype[None]]
@@ -340,28 +351,30 @@ class StarCraftLike(MultiAgentEnv):
         shield_loss = jnp.minimum(state.shield, jnp.sum(raw * hits, axis=0))
         return shield_loss, hp_loss, jnp.any(struck, axis=0)
 
-    def _substep(self, state: SMACState, target: jax.Array, move: jax.Array):
-        """One sub-step with orders ``target [U]`` / ``move [U, 2]``. Returns (state, enemy damage
-        credit, enemies killed)."""
+    def _substep(self, state: SMACState, target: jax.Array, move: jax.Array, geo=None):
+        """One sub-step with orders ``target [U]`` / ``move [U, 2]`` (``geo``: the state's
+        ``_geometry``, if already computed). Returns (state, enemy damage credit, enemies killed)."""
         n, n_all, dt = self.n_units, self.n_all, self.dt
         alive = state.hp > 0
-        d, edge = self._geometry(state)
+        d, edge = self._geometry(state) if geo is None else geo
         healer = self.of("healer", state)
         t = jnp.clip(target, 0, n_all - 1)
-        heal_ok = jnp.take_along_axis(self._heal_target_ok(state), t[:, None], 1)[:, 0]
-        valid = (target >= 0) & alive & alive[t] & jnp.where(healer, heal_ok, True)
-        gap = jnp.take_along_axis(edge, t[:, None], 1)[:, 0]
+        pick = jnp.arange(n_all)[None] == t[:, None]                  # [U, V] one-hot of each target
+        pickf = pick.astype(jnp.float32)
+        heal_ok = jnp.any(pick & self._heal_target_ok(state), axis=1)
+        valid = (target >= 0) & alive & jnp.any(pick & alive[None], axis=1) & jnp.where(healer, heal_ok, True)
+        gap = jnp.sum(jnp.where(pick, edge, 0.0), axis=1)
         rng = self.of("range", state)
         in_range = valid & (gap <= rng + U.RANGE_SLACK)
         cooldown = jnp.maximum(state.cooldown - dt, 0.0)
         fire = in_range & ~healer & (cooldown <= 0.0)
-        shield_loss, hp_loss, struck = self._hits(state, fire, target)
+        shield_loss, hp_loss, struck = self._hits(state, fire, target, edge)
         # heals, computed from the state at the start of the sub-step
         max_hp = self.of("hp", state)
         heal_by = jnp.where(in_range & healer,
                             jnp.minimum(jnp.minimum(U.HEAL_RATE * dt, state.energy / U.ENERGY_PER_HP),
-                                        max_hp[t] - state.hp[t]), 0.0)
-        heal_in = jnp.zeros((n_all,), jnp.float32).at[t].add(heal_by)
+                                        pickf @ (max_hp - state.hp)), 0.0)
+        heal_in = heal_by @ pickf
         hp_after = state.hp - hp_loss
         died = alive & (hp_after <= 0.0)
         hp = jnp.where(died | ~alive, 0.0, jnp.minimum(hp_after + heal_in, max_hp))
@@ -372,8 +385,8 @@ class StarCraftLike(MultiAgentEnv):
         kills = jnp.sum(enemy & died)
         # movement: chase a valid target out of range, else the move order; holders and the dead stay
         chase_step = jnp.minimum(self.of("speed", state) * dt, jnp.maximum(gap - rng, 0.0))
-        toward = state.pos[t] - state.pos
-        chase = toward / jnp.maximum(d[jnp.arange(n_all), t], 1e-6)[:, None] * chase_step[:, None]
+        toward = pickf @ state.pos - state.pos
+        chase = toward / jnp.maximum(jnp.sum(jnp.where(pick, d, 0.0), axis=1), 1e-6)[:, None] * chase_step[:, None]
         disp = jnp.where((valid & ~in_range)[:, None], chase, jnp.where((target >= 0)[:, None], 0.0, move))
         moving = (hp > 0) & ~in_range
         pos = jnp.clip(state.pos + jnp.where(moving[:, None], disp, 0.0), 0.0, MAP_SIZE)
@@ -388,18 +401,20 @@ class StarCraftLike(MultiAgentEnv):
         state = state.replace(pos=pos, hp=hp, shield=shield, cooldown=cooldown, energy=energy, since_damage=since)
         return state, credit, kills
 
-    def _advance(self, state: SMACState, ally_orders: Callable[[SMACState, jax.Array], Tuple[jax.Array, jax.Array]]):
+    def _advance(self, state: SMACState, ally_orders: Callable[[SMACState, Tuple[jax.Array, jax.Array]],
+                                                                Tuple[jax.Array, jax.Array]]):
         """All sub-steps of one step; the enemies follow the script, the allies
-        ``ally_orders(state, script_target)`` (``script_target [U]``: the script's targets this sub-step)."""
+        ``ally_orders(state, script)`` (``script``: the script's (target [U], move [U, 2]) this sub-step)."""
         enemy = jnp.asarray(self.team == 1)
 
         def body(carry, _):
             st, credit, kills = carry
-            s_target, s_move = self._scripted_all(st)
-            a_target, a_move = ally_orders(st, s_target)
+            geo = self._geometry(st)
+            s_target, s_move = self._scripted_all(st, geo)
+            a_target, a_move = ally_orders(st, (s_target, s_move))
             target = jnp.where(enemy, s_target, a_target)
             move = jnp.where(enemy[:, None], s_move, a_move)
-            st, c, k = self._substep(st, target, move)
+            st, c, k = self._substep(st, target, move, geo)
             return (st, credit + c, kills + k), None
 
         (state, credit, kills), _ = jax.lax.scan(body, (state, jnp.zeros(()), jnp.zeros((), jnp.int32)), None,
@@ -427,10 +442,10 @@ class StarCraftLike(MultiAgentEnv):
         act, target, move = self._orders_from_actions(state, self.check_actions(actions))
         attack = target >= self.n_units          # attack orders (heal targets are allies)
 
-        def orders(st, script_target):
+        def orders(st, script):
             # an attack order whose target died passes to the closest living enemy in range
             lost = attack & ~(st.hp[jnp.clip(target, 0, self.n_all - 1)] > 0)
-            return jnp.where(lost, script_target, target), move
+            return jnp.where(lost, script[0], target), move
 
         state, credit, kills = self._advance(state.replace(last_action=act), orders)
         return self._finish(state, credit, kills)
@@ -438,7 +453,7 @@ class StarCraftLike(MultiAgentEnv):
     def mirror_step(self, key: jax.Array, state: SMACState):
         """A step in which the allies follow the opponent's script too (the mirror match)."""
         del key
-        state, credit, kills = self._advance(state, lambda st, script_target: self._scripted_all(st))
+        state, credit, kills = self._advance(state, lambda st, script: script)
         return self._finish(state, credit, kills)
 
     def sample_actions(self, key: jax.Array) -> jax.Array:
@@ -459,25 +474,30 @@ class StarCraftLike(MultiAgentEnv):
         n = self.n_units
         alive = state.hp > 0
         hp, shield, cd, onehot = self._unit_features(state)
-        d, _ = self._geometry(state)
+        geo = self._geometry(state)
+        d = geo[0]
         sight = self.of("sight", state)[:n, None]
-        avail = self.avail_actions(state)
+        avail = self.avail_actions(state, geo)
         own = jnp.concatenate([hp[:n, None], shield[:n, None], cd[:n, None], onehot[:n],
                                avail[:, FIRST_MOVE:FIRST_TARGET].astype(jnp.float32)], 1)
 
-        def others(idx):   # idx [N, K] unit indices -> [N, K, 8] visible, dist, dx, dy, hp, shield, type
-            dd = jnp.take_along_axis(d[:n], idx, 1)
-            vis = alive[idx] & (dd <= sight)
-            rel = (state.pos[idx] - state.pos[:n, None, :]) / sight[..., None]
-            f = jnp.concatenate([vis[..., None], (dd / sight)[..., None], rel, hp[idx][..., None],
-                                 shield[idx][..., None], onehot[idx]], -1)
-            return jnp.where(vis[..., None], f, 0.0), vis
-
-        enemy_idx = jnp.broadcast_to(jnp.arange(n, self.n_all), (n, self.n_enemies))
-        enemy, vis = others(enemy_idx)
+        # every unit as seen from each agent: [N, U, 8] visible, dist, dx, dy, hp, shield, type (3)
+        # (slices only: the enemies are columns n.., the other allies the off-diagonal of the first
+        # n columns)
+        dd = d[:n]
+        vis = alive[None] & (dd <= sight)
+        rel = (state.pos[None] - state.pos[:n, None, :]) / sight[..., None]
+        units = jnp.concatenate([jnp.broadcast_to(x, (n,) + x.shape[-2:]) for x in (
+            vis[..., None].astype(jnp.float32), (dd / sight)[..., None], rel, hp[None, :, None],
+            shield[None, :, None], onehot[None])], -1)
+        units = jnp.where(vis[..., None], units, 0.0)
+        enemy = units[:, n:]
         attackable = avail[:, FIRST_TARGET:FIRST_TARGET + self.n_enemies] & ~self.of("healer", state)[:n, None]
-        enemy = jnp.concatenate([enemy[..., :1], (attackable & vis)[..., None].astype(jnp.float32), enemy[..., 1:]], -1)
-        ally, _ = others(jnp.asarray(self._others))
+        enemy = jnp.concatenate([enemy[..., :1], (attackable & vis[:, n:])[..., None].astype(jnp.float32),
+                                 enemy[..., 1:]], -1)
+        # drop the diagonal (self) of the [n, n] block: after the first entry, every (n+1)-th is diagonal
+        f = units.shape[-1]
+        ally = units[:, :n].reshape(n * n, f)[1:].reshape(n - 1, n + 1, f)[:, :n].reshape(n, n - 1, f)
         obs = jnp.concatenate([own, enemy.reshape(n, -1), ally.reshape(n, -1)], 1)
         return jnp.where(alive[:n, None], obs, 0.0).astype(jnp.float32)
 

@@ -68,6 +68,11 @@ SHIELD_REGEN, SHIELD_DELAY = 2.0, 10.0
 MIN_DAMAGE = 0.5
 # colossus splash: units whose edge lies within this distance of the target's edge are hit too
 SPLASH_RADIUS = 0.5
+# SMAC's shooting range: a target action is legal for a target whose centre is this close (or
+# within the unit's own range, when that reaches further); the unit approaches a target beyond its
+# weapon's range by itself, as StarCraft does for an attack order (this is what makes melee units
+# usable with compass moves)
+SHOOT_RANGE = 6.0
 # ranges are checked with this slack (map units), so that a chase that stops at range by float32
 # rounding, a hair beyond it, counts as in range
 RANGE_SLACK = 1e-3
