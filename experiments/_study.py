@@ -190,3 +190,26 @@ def pem_comparisons(finals: Dict[Tuple[str, str], np.ndarray], envs: Sequence[st
             out.append(row)
     return out
 
+
+def run_cells(a: argparse.Namespace, json_path: Path, rows: list, run_cell: Callable[[Any], Dict[str, Any]],
+              summary: Callable[[Dict[str, Any]], str], save: Callable[[list, bool], None], tag: str = "") -> list:
+    """The resumable loop over ``a.configs``: each (env, algo) cell not already in ``rows`` (kept by
+    ``--resume``) is trained with ``run_cell(cfg)``, its one-line ``summary(row)`` printed and the
+    results written by ``save(rows, complete)`` after every cell (so a cut-short study keeps its
+    finished cells). Returns the rows of ``a.configs`` in its order. ``tag`` follows the env name in
+    the progress lines (e.g. " v2")."""
+    done = {(r["env"], r["algo"]) for r in rows}
+    for (env, algo), cfg in a.configs.items():
+        if (env, algo) in done:
+            print(f"== {env} / {label(algo)}: kept from {json_path}", flush=True)
+            continue
+        print(f"== {env}{tag} / {label(algo)}: {cfg.seeds} seeds x {cfg.num_iterations * cfg.iteration_steps:,} steps",
+              flush=True)
+        r = run_cell(cfg)
+        rows.append(r)
+        print(f"   {summary(r)}", flush=True)
+        save(rows, all(k in {(x["env"], x["algo"]) for x in rows} for k in a.configs))
+    order = list(a.configs)
+    return sorted((r for r in rows if (r["env"], r["algo"]) in a.configs),
+                  key=lambda r: order.index((r["env"], r["algo"])))
+

@@ -120,24 +120,21 @@ def main(argv=None) -> int:
     out_dir, runs_root = Path(a.out), Path(a.runs)
     json_path, png_path = out_dir / "mamujoco_study.json", out_dir / "mamujoco_study.png"
     rows = _study.previous_rows(json_path, a, fail) if a.resume else []
-    done = {(r["env"], r["algo"]) for r in rows}
-    for (env, algo), cfg in a.configs.items():
-        if (env, algo) in done:
-            print(f"== {env} / {_study.label(algo)}: kept from {json_path}", flush=True)
-            continue
-        print(f"== {env} / {_study.label(algo)}: {cfg.seeds} seeds x {cfg.num_iterations * cfg.iteration_steps:,} steps",
-              flush=True)
+
+    def run_cell(cfg):
         r = _study.train_row(cfg, runs_root, not a.no_progress, "eval_return")
         r["machine"] = machine()
-        rows.append(r)
-        print(f"   final eval return {r['final_mean']:.1f} ± {r['final_ci95']:.1f}, {r['steps_per_second']:,.0f} "
-              f"env-steps/s, compile {r['compile_s']:.0f} s, wall {r['wall_s']:.0f} s", flush=True)
-        # after every run, so a study cut short keeps what it finished (--resume continues it)
-        complete = all(k in {(x["env"], x["algo"]) for x in rows} for k in a.configs)
+        return r
+
+    def summary(r):
+        return (f"final eval return {r['final_mean']:.1f} ± {r['final_ci95']:.1f}, {r['steps_per_second']:,.0f} "
+                f"env-steps/s, compile {r['compile_s']:.0f} s, wall {r['wall_s']:.0f} s")
+
+    def save(rows, complete):
         write_json(json_path, result_json(a, rows, complete))
         plot_curves(rows, png_path)
-    order = list(a.configs)
-    rows = sorted((r for r in rows if (r["env"], r["algo"]) in a.configs), key=lambda r: order.index((r["env"], r["algo"])))
+
+    rows = _study.run_cells(a, json_path, rows, run_cell, summary, save)
     print()
     print(results_table(rows))
     print(f"reference: {HARL_REFERENCE['source']}: HAPPO ≈ {HARL_REFERENCE['return']} on {HARL_REFERENCE['task']} "

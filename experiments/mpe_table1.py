@@ -150,25 +150,22 @@ def main(argv=None) -> int:
     name = f"mpe_table1_{a.mpe_version}"
     json_path, png_path = out_dir / f"{name}.json", out_dir / f"{name}.png"
     rows = _study.previous_rows(json_path, a, fail, keys=("steps", "seeds", "mpe_version")) if a.resume else []
-    done = {(r["env"], r["algo"]) for r in rows}
-    for (env, algo), cfg in a.configs.items():
-        if (env, algo) in done:
-            print(f"== {env} / {_study.label(algo)}: kept from {json_path}", flush=True)
-            continue
-        print(f"== {env} {a.mpe_version} / {_study.label(algo)}: {cfg.seeds} seeds x "
-              f"{cfg.num_iterations * cfg.iteration_steps:,} steps", flush=True)
+
+    def run_cell(cfg):
         r = _study.train_row(cfg, runs_root, not a.no_progress, "eval_return")
         r["stats"] = cell_stats(r)
-        rows.append(r)
+        return r
+
+    def summary(r):
         s = r["stats"]
-        print(f"   Final {s['final']:.2f} ± {s['final_ci95']:.2f}, Mean {s['mean']:.2f}, Std {s['std']:.2f}, "
-              f"IQM {s['iqm']:.2f}; paper {fmt_paper(env, algo)}; wall {r['wall_s']:.0f} s", flush=True)
-        complete = all(k in {(x["env"], x["algo"]) for x in rows} for k in a.configs)
-        write_json(json_path, result_json(a, rows, complete))   # after every cell: --resume continues
+        return (f"Final {s['final']:.2f} ± {s['final_ci95']:.2f}, Mean {s['mean']:.2f}, Std {s['std']:.2f}, "
+                f"IQM {s['iqm']:.2f}; paper {fmt_paper(r['env'], r['algo'])}; wall {r['wall_s']:.0f} s")
+
+    def save(rows, complete):
+        write_json(json_path, result_json(a, rows, complete))
         plot_curves(rows, a.mpe_version, png_path)
-    order = list(a.configs)
-    rows = sorted((r for r in rows if (r["env"], r["algo"]) in a.configs),
-                  key=lambda r: order.index((r["env"], r["algo"])))
+
+    rows = _study.run_cells(a, json_path, rows, run_cell, summary, save, tag=f" {a.mpe_version}")
     result = result_json(a, rows, True)
     print()
     print(results_table(rows, a.mpe_version))

@@ -171,24 +171,17 @@ def main(argv=None) -> int:
     out_dir, runs_root = Path(a.out), Path(a.runs)
     json_path, png_path = out_dir / "smac_table2.json", out_dir / "smac_table2.png"
     rows = _study.previous_rows(json_path, a, fail) if a.resume else []
-    done = {(r["env"], r["algo"]) for r in rows}
-    for (env, algo), cfg in a.configs.items():
-        if (env, algo) in done:
-            print(f"== {env} / {_study.label(algo)}: kept from {json_path}", flush=True)
-            continue
-        print(f"== {env} / {_study.label(algo)}: {cfg.seeds} seeds x {cfg.num_iterations * cfg.iteration_steps:,} "
-              f"steps", flush=True)
-        r = run_cell(cfg, runs_root, not a.no_progress)
-        rows.append(r)
+
+    def summary(r):
         s = r["stats"]
-        print(f"   Final {s['final']:.2f} ± {s['final_ci95']:.2f}, Mean {s['mean']:.2f}, Std {s['std']:.2f}, "
-              f"win rate {s['win_rate']:.3f}; paper {fmt_paper(env, algo)}; wall {r['wall_s']:.0f} s", flush=True)
-        complete = all(k in {(x["env"], x["algo"]) for x in rows} for k in a.configs)
-        write_json(json_path, result_json(a, rows, complete))   # after every cell: --resume continues
+        return (f"Final {s['final']:.2f} ± {s['final_ci95']:.2f}, Mean {s['mean']:.2f}, Std {s['std']:.2f}, "
+                f"win rate {s['win_rate']:.3f}; paper {fmt_paper(r['env'], r['algo'])}; wall {r['wall_s']:.0f} s")
+
+    def save(rows, complete):
+        write_json(json_path, result_json(a, rows, complete))
         plot_curves(rows, png_path)
-    order = list(a.configs)
-    rows = sorted((r for r in rows if (r["env"], r["algo"]) in a.configs),
-                  key=lambda r: order.index((r["env"], r["algo"])))
+
+    rows = _study.run_cells(a, json_path, rows, lambda cfg: run_cell(cfg, runs_root, not a.no_progress), summary, save)
     result = result_json(a, rows, True)
     print()
     print(results_table(rows))
