@@ -46,12 +46,12 @@ from envs.wrappers import AutoResetWrapper
 pytestmark = pytest.mark.optimized
 
 B = 8  # parallel environments per rollout
-# variants whose rollout compiles and runs in a few seconds (about 4 s for MPE, 9 s for SAR, 20 s
-# for terran_5v5, CPU time); the rest run under `make test-slow`: sar_swarm (sar's code at swarm
-# size), protoss_5v5 (terran_5v5's code with the other unit table) and any env not listed, e.g. the
-# brax MA-MuJoCo tasks (minutes of compile each)
+# variants whose rollout compiles and runs in a few seconds (about 4 s for MPE, 9 s for SAR, CPU
+# time); the rest run under `make test-slow`: sar_swarm (sar's code at swarm size), the
+# StarCraft-like maps (20 s each; their rules, masks and illegal actions are in test_smac_rules.py)
+# and any env not listed, e.g. the brax MA-MuJoCo tasks (minutes of compile each)
 FAST = {"spread-cont", "spread-disc", "reference-cont", "reference-disc", "sar", "sar_discrete",
-        "spread-cont-v2", "reference-disc-v2", "terran_5v5"}
+        "spread-cont-v2", "reference-disc-v2"}
 # fast envs whose episodes are cut to SLOW_MAX_STEPS too (a StarCraft-like step costs 4 combat
 # sub-steps; 2.5 episodes of 40 steps still end and auto-reset every copy twice)
 SHORT = {"terran_5v5"}

@@ -5,6 +5,7 @@ monotonicity and its VDN special case, the temperature's direction, the replay b
 wrap-around, and the engine's guarantees (determinism, bitwise resume with a filled buffer, bad
 configs as one-line errors)."""
 import json
+import shutil
 import signal
 
 import jax
@@ -18,6 +19,7 @@ from pemjax.algorithms.agent_nets import polyak
 from pemjax.algorithms.offpolicy import OffPolicy
 from pemjax.config import ConfigError, load_config
 from pemjax.networks import QMixer
+from pemjax.runner import run_training
 from pemjax.train import make_env, make_train
 
 TINY = {"total_steps": 240, "num_envs": 4, "train_interval": 10, "buffer_size": 200, "replay_batch_size": 16,
@@ -292,6 +294,27 @@ def test_an_off_policy_sweep_point_equals_a_separate_run_with_that_value():
     assert len(set(losses.tolist())) == n                     # every point trained differently
 
 
+def test_resume_with_a_filled_buffer_is_bitwise(tmp_path):
+    """In process: a HATD3 run whose buffer has wrapped, resumed from its second-to-last checkpoint,
+    ends with the same parameters and metrics bytes (the buffer is part of the checkpointed state).
+    The SIGKILL version in its own processes is the slow test below."""
+    cfg = load_config("spread", "hatd3", {**TINY, "seeds": 2, "total_steps": 480, "checkpoint_every": 4})
+    res = run_training(cfg, out_root=tmp_path / "runs", progress=False, plot=False)
+    run = res["run_dir"]
+    again = tmp_path / "again"
+    shutil.copytree(run, again)
+    last = max(int(p.name) for p in (again / "checkpoints").iterdir() if p.is_dir())
+    shutil.rmtree(again / "checkpoints" / str(last))
+    (again / "checkpoints" / f"{last}.manifest.json").unlink()
+    res2 = run_training(cfg, progress=False, plot=False, resume=again)
+    assert res2["summary"]["resumed_from_iteration"] == 8
+    assert (again / "params.msgpack").read_bytes() == (run / "params.msgpack").read_bytes()
+    assert (again / "metrics.jsonl").read_bytes() == (run / "metrics.jsonl").read_bytes()
+    rows = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+    assert max(r["buffer_fill"] for r in rows) == 1.0       # the 200-slot buffer filled up and wrapped
+
+
+@pytest.mark.slow   # three processes; the in-process resume above is in the default suite
 def test_sigkilled_with_a_filled_buffer_and_resumed_is_bitwise(tmp_path):
     """A real SIGKILL (own process) after chunk 3's metrics, before its checkpoint, then resume:
     params and metrics byte-identical to an uninterrupted run; the buffer had wrapped by then (200
