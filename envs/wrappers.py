@@ -149,7 +149,9 @@ class EpisodeStatsWrapper(Wrapper):
     - ``episode_normalized_return``: the inner ``info["normalized_return"]`` of the final step,
       present only when the inner env reports that key (e.g. SAR);
     - ``episode_won``: the inner ``info["won"]`` of the final step, present only when the inner env
-      reports that key (the StarCraft-like battles).
+      reports that key (the StarCraft-like battles);
+    - ``episode_<name>`` for every ``name`` of the inner env's ``episode_metrics`` (a tuple of its
+      ``info`` keys, e.g. SAR's detection and collision counts): that entry of the final step.
 
     Use it outermost, around :class:`AutoResetWrapper`; the counters restart on their own at
     every episode end, whatever is inside.
@@ -179,6 +181,8 @@ class EpisodeStatsWrapper(Wrapper):
                 done, jnp.asarray(info["normalized_return"], jnp.float32), 0.0)
         if "won" in info:
             info["episode_won"] = done & jnp.asarray(info["won"], bool)
+        for name in getattr(self._env, "episode_metrics", ()):
+            info[f"episode_{name}"] = jnp.where(done, jnp.asarray(info[name], jnp.float32), 0.0)
         state = EpisodeStatsState(env_state=env_state,
                                   team_return=jnp.where(done, 0.0, team_return),
                                   length=jnp.where(done, 0, length))

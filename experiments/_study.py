@@ -1,4 +1,4 @@
-"""What the experiment scripts (learning_check, sar_study, mamujoco_study, mpe_table1, smac_table2)
+"""What the experiment scripts (learning_check, sar_fig3, mamujoco_study, mpe_table1, smac_table2)
 share: one-line argument errors, the ``--steps`` / ``--seeds`` checks, one training run summarised as
 a row (final deterministic-evaluation value over seeds with its 95% CI, the curves, timing), mean ±
 95% CI curve panels, atomic JSON output and the PEM-variant-vs-base comparisons of the tables.
@@ -22,7 +22,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 ALGO_LABEL = {"happo": "HAPPO", "pem_happo": "PEM+HAPPO", "mappo": "MAPPO", "pem_mappo": "PEM+MAPPO",
-              "haa2c": "HAA2C", "pem_haa2c": "PEM+HAA2C"}
+              "haa2c": "HAA2C", "pem_haa2c": "PEM+HAA2C", "masac": "MASAC", "ddqn": "DDQN", "qmix": "QMIX"}
 
 
 def label(algo: str) -> str:
@@ -192,24 +192,25 @@ def pem_comparisons(finals: Dict[Tuple[str, str], np.ndarray], envs: Sequence[st
 
 
 def run_cells(a: argparse.Namespace, json_path: Path, rows: list, run_cell: Callable[[Any], Dict[str, Any]],
-              summary: Callable[[Dict[str, Any]], str], save: Callable[[list, bool], None], tag: str = "") -> list:
-    """The resumable loop over ``a.configs``: each (env, algo) cell not already in ``rows`` (kept by
-    ``--resume``) is trained with ``run_cell(cfg)``, its one-line ``summary(row)`` printed and the
-    results written by ``save(rows, complete)`` after every cell (so a cut-short study keeps its
-    finished cells). Returns the rows of ``a.configs`` in its order. ``tag`` follows the env name in
-    the progress lines (e.g. " v2")."""
-    done = {(r["env"], r["algo"]) for r in rows}
-    for (env, algo), cfg in a.configs.items():
-        if (env, algo) in done:
-            print(f"== {env} / {label(algo)}: kept from {json_path}", flush=True)
+              summary: Callable[[Dict[str, Any]], str], save: Callable[[list, bool], None], tag: str = "",
+              key: Callable[[Dict[str, Any]], tuple] = lambda r: (r["env"], r["algo"])) -> list:
+    """The resumable loop over ``a.configs`` (``{cell key: config}``, the key ``(env, algo, ...)``):
+    each cell not already in ``rows`` (kept by ``--resume``; ``key(row)`` gives a row's cell key) is
+    trained with ``run_cell(cfg)``, its one-line ``summary(row)`` printed and the results written by
+    ``save(rows, complete)`` after every cell (so a cut-short study keeps its finished cells).
+    Returns the rows of ``a.configs`` in its order. ``tag`` follows the env name in the progress
+    lines (e.g. " v2")."""
+    done = {key(r) for r in rows}
+    for cell, cfg in a.configs.items():
+        env, algo, rest = cell[0], cell[1], "".join(f" / {x}" for x in cell[2:])
+        if cell in done:
+            print(f"== {env} / {label(algo)}{rest}: kept from {json_path}", flush=True)
             continue
-        print(f"== {env}{tag} / {label(algo)}: {cfg.seeds} seeds x {cfg.num_iterations * cfg.iteration_steps:,} steps",
-              flush=True)
+        print(f"== {env}{tag} / {label(algo)}{rest}: {cfg.seeds} seeds x "
+              f"{cfg.num_iterations * cfg.iteration_steps:,} steps", flush=True)
         r = run_cell(cfg)
         rows.append(r)
         print(f"   {summary(r)}", flush=True)
-        save(rows, all(k in {(x["env"], x["algo"]) for x in rows} for k in a.configs))
+        save(rows, all(k in {key(x) for x in rows} for k in a.configs))
     order = list(a.configs)
-    return sorted((r for r in rows if (r["env"], r["algo"]) in a.configs),
-                  key=lambda r: order.index((r["env"], r["algo"])))
-
+    return sorted((r for r in rows if key(r) in a.configs), key=lambda r: order.index(key(r)))

@@ -354,6 +354,10 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"config: env_kwargs={dict(cfg.env_kwargs)!r} rejected by {cfg.env!r}: {e}") from None
     except ImportError as e:  # an optional extra (brax for the MA-MuJoCo tasks) is not installed
         raise ConfigError(f"config: env {cfg.env!r} cannot be built: {e}") from None
+    if getattr(env, "shaped", False) and abs(env.shape_gamma - cfg.gamma) > 1e-9:
+        raise ConfigError(f"config: env_kwargs.shape_gamma={env.shape_gamma:g} differs from gamma={cfg.gamma:g}: "
+                          f"the potential-based shaping then changes which policies are optimal; set "
+                          f"env_kwargs.shape_gamma={cfg.gamma:g} (or turn the shaping off)")
     if cfg.algo not in ALGOS:
         _fail("algo", cfg.algo, f"valid algorithms: {', '.join(ALGOS)}")
     for key in ("seeds", "total_steps", "num_envs", "rollout_len", "ppo_epoch", "num_minibatch",

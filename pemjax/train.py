@@ -72,6 +72,8 @@ class Engine:
         info = jax.eval_shape(lambda s: env.step(k, s, env.sample_actions(k))[5], st)
         self.has_normalized_return = "episode_normalized_return" in info
         self.has_won = "episode_won" in info
+        #: the env's extra end-of-episode diagnostics (``episode_metrics``), reported as eval_<name>
+        self.episode_metrics = tuple(getattr(env, "episode_metrics", ()))
 
     # ---- hyperparameters -----------------------------------------------------------------------
     def hparams(self) -> Dict[str, np.ndarray]:
@@ -114,9 +116,10 @@ class Engine:
         k_reset, k_run = jax.random.split(key)
         obs, state = jax.vmap(env.reset)(jax.random.split(k_reset, cfg.eval_episodes))
         zeros = jnp.zeros((cfg.eval_episodes,))
+        names = self.episode_metrics
 
         def body(carry, k):
-            state, obs, seen, ret, norm, won = carry
+            state, obs, seen, ret, norm, won, extra = carry
             action = policy(params, obs, None if avail_of is None else avail_of(state))
             obs, state, _, _, _, info = jax.vmap(env.step)(jax.random.split(k, cfg.eval_episodes), state, action)
             first = jnp.logical_and(info["episode_done"], jnp.logical_not(seen))
@@ -125,10 +128,11 @@ class Engine:
                 norm = jnp.where(first, info["episode_normalized_return"], norm)
             if "episode_won" in info:
                 won = jnp.where(first, info["episode_won"].astype(jnp.float32), won)
-            return (state, obs, jnp.logical_or(seen, first), ret, norm, won), None
+            extra = {n: jnp.where(first, info[f"episode_{n}"], extra[n]) for n in names}
+            return (state, obs, jnp.logical_or(seen, first), ret, norm, won, extra), None
 
-        init = (state, obs, jnp.zeros((cfg.eval_episodes,), bool), zeros, zeros, zeros)
-        (_, _, seen, ret, norm, won), _ = jax.lax.scan(body, init, jax.random.split(k_run, env.max_steps))
+        init = (state, obs, jnp.zeros((cfg.eval_episodes,), bool), zeros, zeros, zeros, {n: zeros for n in names})
+        (_, _, seen, ret, norm, won, extra), _ = jax.lax.scan(body, init, jax.random.split(k_run, env.max_steps))
         # every registered env ends an episode within max_steps; statistics use completed ones only
         n = jnp.maximum(jnp.sum(seen), 1)
         mean = jnp.sum(jnp.where(seen, ret, 0.0)) / n
@@ -139,6 +143,8 @@ class Engine:
             out["eval_normalized_return"] = jnp.sum(jnp.where(seen, norm, 0.0)) / n
         if self.has_won:
             out["eval_win_rate"] = jnp.sum(jnp.where(seen, won, 0.0)) / n
+        for name in names:
+            out[f"eval_{name}"] = jnp.sum(jnp.where(seen, extra[name], 0.0)) / n
         return out
 
     # ---- the chunk function ----------------------------------------------------------------------

@@ -65,7 +65,11 @@ def test_defaults_and_presets():
 @pytest.mark.parametrize("kw,word", [(dict(n_victims=0), "n_victims"), (dict(rescue_steps=1.5), "rescue_steps"),
                                      (dict(damping=1.0), "damping"), (dict(n_obstacles=16), "n_obstacles"),
                                      (dict(global_state_kind="x"), "global_state_kind"),
-                                     (dict(obstacle_radius_min=0.3), "obstacle_radius_min")])
+                                     (dict(obstacle_radius_min=0.3), "obstacle_radius_min"),
+                                     (dict(shape_gamma=0.0), "shape_gamma"), (dict(shape_gamma=1.5), "shape_gamma"),
+                                     (dict(shape_approach=-1.0), "shape_approach"),
+                                     (dict(shape_radius=0.0), "shape_radius"),
+                                     (dict(victim_order="random"), "victim_order")])
 def test_bad_arguments_give_one_line_errors(kw, word):
     with pytest.raises(ValueError) as e:
         envs.make("sar", **kw)
@@ -93,7 +97,9 @@ def _hand_state(env: SearchAndRescue) -> SARState:
                              jnp.float32),
         detected=jnp.array([True, False, True, True, False, False]),
         rescued=jnp.array([False, False, False, True, False, False]),
-        progress=jnp.asarray(progress), visited=jnp.asarray(visited), step=jnp.array(17, jnp.int32))
+        progress=jnp.asarray(progress), visited=jnp.asarray(visited), step=jnp.array(17, jnp.int32),
+        reached=jnp.array([True, False, False, True, False, False]), collisions=jnp.array(4, jnp.int32),
+        obstacle_hits=jnp.array(2, jnp.int32), task_return=jnp.array(0.5, jnp.float32))
 
 
 HAND_ACTIONS = np.array([[1.0, 0.5, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-0.2, 0.0, 0.7]], np.float32)
@@ -201,6 +207,12 @@ def test_one_step_matches_the_numpy_reference():
     assert ref["progress"][1, 1] == 1 and ref["progress"][0, 2] == 0             # not winching here
     assert int(nxt.step) == 18 and not term.any() and not trunc.any()
     assert float(info["normalized_return"]) == pytest.approx(2 / 6)
+    # diagnostics: victim 1 is detected with rescuer 0 within reach; one more collision and push-out
+    np.testing.assert_array_equal(np.asarray(nxt.reached), [True, True, False, True, False, False])
+    assert float(info["detected_fraction"]) == pytest.approx(5 / 6)
+    assert float(info["reached_fraction"]) == pytest.approx(3 / 6)
+    assert int(info["collisions"]) == 5 and int(info["obstacle_hits"]) == 3
+    assert float(info["task_return"]) == pytest.approx(0.5 + 1.1)
     for i, o in enumerate(_reference_obs(env, nxt)):
         np.testing.assert_allclose(obs[i, :o.size], o, atol=1e-6, err_msg=f"agent {i}")
         assert np.all(np.asarray(obs[i, o.size:]) == 0.0)
@@ -256,6 +268,93 @@ def test_termination_truncation_and_normalized_return():
                            length=jnp.int32(5))
     info = jax.jit(wrapped.step)(KEY, ws, still)[-1]
     assert bool(info["episode_done"]) and float(info["episode_normalized_return"]) == 1.0
+
+
+def test_nearest_victim_order_sorts_each_agents_slots():
+    fixed, nearest = envs.make("sar"), envs.make("sar", victim_order="nearest")
+    st = _hand_state(fixed)
+    o_fixed, o_near = np.asarray(fixed.observe(st)), np.asarray(nearest.observe(st))
+    c = 7 + 2 * (fixed.num_agents - 1)
+    np.testing.assert_array_equal(o_fixed[:, :c], o_near[:, :c])      # common part unchanged
+    det, res = np.asarray(st.detected), np.asarray(st.rescued)
+    for i in range(fixed.num_agents):
+        w = 5 if i >= fixed.n_scouts else 4
+        slots = o_fixed[i, c:c + w * 6].reshape(6, w)
+        # reference: open victims by distance, then rescued, then undetected, ties in index order
+        dist = np.hypot(*(np.asarray(st.victim_pos, float) - np.asarray(st.pos[i], float)).T)
+        open_ = [v for v in sorted(range(6), key=lambda v: dist[v]) if det[v] and not res[v]]
+        order = open_ + [v for v in range(6) if res[v]] + [v for v in range(6) if not det[v]]
+        np.testing.assert_allclose(o_near[i, c:c + w * 6].reshape(6, w), slots[order], atol=1e-6, err_msg=f"agent {i}")
+        np.testing.assert_array_equal(o_near[i, c + w * 6:], o_fixed[i, c + w * 6:])   # coverage, padding
+
+
+# ---- potential-based shaping -------------------------------------------------------------------
+SHAPING = dict(shape_approach=0.5, shape_progress=0.3, shape_coverage=0.25, shape_radius=0.8, shape_gamma=0.97)
+
+
+def _reference_potential(st, n_scouts=2, rescue_steps=3, w=SHAPING) -> float:
+    """phi of the docstring, one victim and one rescuer at a time (float64)."""
+    total = w["shape_coverage"] * float(np.mean(np.asarray(st.visited)))
+    for v in range(len(st.victim_pos)):
+        if not bool(st.detected[v]) or bool(st.rescued[v]):
+            continue
+        close = [max(0.0, 1.0 - float(np.hypot(*(np.asarray(p, float) - np.asarray(st.victim_pos[v], float))))
+                     / w["shape_radius"]) for p in st.pos[n_scouts:]]
+        prog = max(int(st.progress[r, v]) for r in range(len(st.progress))) / rescue_steps
+        total += w["shape_approach"] * max(close) + w["shape_progress"] * prog
+    return total
+
+
+@functools.lru_cache(maxsize=None)
+def _scripted_episode(shaped: bool):
+    """One scripted sar episode (200 steps, no auto-reset): states before each step, rewards, infos."""
+    env = envs.make("sar", **(SHAPING if shaped else {}))
+    policy = scripted_policy(env)
+
+    def body(carry, k):
+        obs, st = carry
+        obs2, st2, r, term, trunc, info = env.step(k, st, policy(k, obs))
+        return (obs2, st2), (st, st2, r[0], term[0], info)
+
+    obs, st = env.reset(jax.random.PRNGKey(3))
+    _, out = jax.lax.scan(body, (obs, st), jax.random.split(KEY, env.max_steps))
+    return jax.device_get(out)
+
+
+def test_shaping_is_potential_based_and_changes_nothing_else():
+    before, after, r_plain, term, info = _scripted_episode(False)
+    before_s, after_s, r_shaped, term_s, info_s = _scripted_episode(True)
+    # the same dynamics, termination and metric; unshaped reward = task_return increments
+    jax.tree.map(np.testing.assert_array_equal, (before, term, info), (before_s, term_s, info_s))
+    t_end = int(np.argmax(term)) + 1 if term.any() else len(term)
+    assert 20 < t_end <= len(term) and info["normalized_return"][t_end - 1] > 0.5
+    task = np.diff(np.concatenate([[0.0], info["task_return"]]))
+    np.testing.assert_allclose(r_plain[:t_end], task[:t_end], atol=1e-5)
+    # F_t = gamma phi(s_t+1) - phi(s_t), phi(terminal) = 0, against the loop reference
+    g = SHAPING["shape_gamma"]
+    take = lambda tree, t: jax.tree.map(lambda x: x[t], tree)
+    phi = np.array([_reference_potential(take(before, t)) for t in range(t_end)])
+    phi_next = np.array([0.0 if term[t] else _reference_potential(take(after, t)) for t in range(t_end)])
+    np.testing.assert_allclose(r_shaped[:t_end] - r_plain[:t_end], g * phi_next - phi, atol=2e-5)
+    assert np.abs(g * phi_next - phi).max() > 0.01  # the shaping did something
+    # the discounted shaping telescopes: sum_t g^t F_t = g^T phi(s_T) - phi(s_0)
+    disc = g ** np.arange(t_end)
+    lhs = float(np.sum(disc * (r_shaped[:t_end] - r_plain[:t_end])))
+    assert lhs == pytest.approx(g ** t_end * phi_next[-1] - phi[0], abs=1e-4)
+
+
+def test_diagnostics_reach_the_episode_statistics():
+    env = envs.make("sar")
+    assert env.episode_metrics == ("detected_fraction", "reached_fraction", "collisions", "obstacle_hits",
+                                   "task_return")
+    wrapped = EpisodeStatsWrapper(AutoResetWrapper(env))
+    ws = EpisodeStatsState(env_state=_last_rescue_state(env, 5), team_return=jnp.float32(0.0),
+                           length=jnp.int32(5))
+    info = jax.jit(wrapped.step)(KEY, ws, jnp.zeros((4, 3)).at[2, 2].set(1.0))[-1]
+    assert bool(info["episode_done"])
+    for name in env.episode_metrics:
+        assert float(info[f"episode_{name}"]) == pytest.approx(float(info[name])), name
+    assert float(info["episode_task_return"]) == pytest.approx(0.5 + 1.0 - 0.1)
 
 
 # ---- long vmapped rollouts: invariants, determinism ----------------------------------------------

@@ -368,12 +368,12 @@ def test_padding_with_huge_or_nonfinite_garbage():
     assert not failures, f"padding values {failures} changed the log-probs"
 
 
-# ---- experiments/sar_study.py ------------------------------------------------------------------
+# ---- experiments/sar_fig3.py -------------------------------------------------------------------
 def _study():
     import importlib.util
     from pathlib import Path
-    path = Path(__file__).resolve().parents[1] / "experiments" / "sar_study.py"
-    spec = importlib.util.spec_from_file_location("sar_study", path)
+    path = Path(__file__).resolve().parents[1] / "experiments" / "sar_fig3.py"
+    spec = importlib.util.spec_from_file_location("sar_fig3", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -381,8 +381,9 @@ def _study():
 
 @pytest.mark.parametrize("argv,needle", [
     (["--envs", "sar,moon"], "unknown 'moon'"),
-    (["--envs", "sar_swarm"], "unknown 'sar_swarm'"),
     (["--algos", "ppo"], "unknown 'ppo'"),
+    (["--algos", "qmix", "--envs", "sar"], "no (env, algo) pair fits"),
+    (["--variants", "maybe"], "unknown 'maybe'"),
     (["--steps", "0"], ">= 1"),
     (["--steps", "lots"], "not a number"),
     (["--seeds", "0"], "positive"),
@@ -394,35 +395,72 @@ def test_study_bad_arguments_are_one_line_errors(argv, needle, capsys):
         _study().parse_args(argv)
     assert exc.value.code == 2
     lines = capsys.readouterr().err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("sar_study: error:") and needle in lines[0], lines
+    assert len(lines) == 1 and lines[0].startswith("sar_fig3: error:") and needle in lines[0], lines
 
 
-def test_study_goal_needs_both_conditions():
-    verdict = _study().goal_verdict
-    assert verdict(0.99, 0.985) == "met"
-    assert verdict(0.95, 0.985).startswith("missed") and "below scripted" in verdict(0.95, 0.985)
-    assert "below 0.8" in verdict(0.7, 0.6) and "scripted" not in verdict(0.7, 0.6)
-    assert "below 0.8" in verdict(0.5, 0.9) and "below scripted" in verdict(0.5, 0.9)
-    assert verdict(0.985, 0.985).startswith("missed")   # "above" the scripted policy is strict
+def test_study_cells_follow_the_action_spaces_and_variants():
+    st = _study()
+    a = st.parse_args([])
+    assert set(a.configs) == {(e, al, v) for e in ("sar", "sar_discrete") for al in st.DEFAULT_ALGOS[st.action_space(e)]
+                              for v in ("default", "no-shaping", "fixed-order")}
+    a = st.parse_args(["--algos", "masac,ddqn,pem_mappo", "--variants", "plain"])
+    assert set(a.configs) == {("sar", "masac", "plain"), ("sar", "pem_mappo", "plain"),
+                              ("sar_discrete", "ddqn", "plain"), ("sar_discrete", "pem_mappo", "plain")}
+    assert set(a.skipped) == {("sar", "ddqn"), ("sar_discrete", "masac")}
+    for (env, algo, _), cfg in a.configs.items():
+        assert st.shaping_of(cfg) == "off" and cfg.env_kwargs["victim_order"] == "fixed"
+        assert cfg.env == env and cfg.algo == algo
+    # the config file turns both options on; each variant switches one off
+    on = st.config_for("sar", "pem_mappo", 1000, 2)
+    assert st.shaping_of(on) == "on" and on.env_kwargs["victim_order"] == "nearest"
+    assert st.shaping_of(st.config_for("sar", "happo", 1000, 2, "no-shaping")) == "off"
+    fixed = st.config_for("sar_discrete", "happo", 1000, 2, "fixed-order")
+    assert st.shaping_of(fixed) == "on" and fixed.env_kwargs["victim_order"] == "fixed"
+
+
+def test_study_goal_verdicts_take_the_best_pem_variant():
+    verdicts = _study().goal_verdicts
+    row = lambda env, algo, m, v="default": {"env": env, "algo": algo, "final_mean": m, "final_ci95": 0.1, "variant": v}
+    v = verdicts([row("sar", "pem_mappo", 0.7), row("sar", "pem_happo", 0.85, "no-shaping"), row("sar", "mappo", 0.95),
+                  row("sar_discrete", "pem_happo", 0.5)], ["sar", "sar_discrete"])
+    assert v["sar"].startswith("met (best: PEM+HAPPO (no-shaping) 0.850")
+    assert v["sar_discrete"].startswith("missed by 0.100")
+    assert verdicts([row("sar", "mappo", 0.95)], ["sar"]) == {}
 
 
 @pytest.mark.slow
 def test_study_tiny_run(tmp_path, monkeypatch, capsys):
-    """One minuscule (env, algo): baselines, table, JSON and PNG written; numbers consistent."""
+    """One minuscule cell: baselines, table, JSON and both PNGs written; numbers consistent;
+    --resume keeps the cell."""
     st = _study()
     real = st.config_for
     monkeypatch.setattr(st, "config_for", lambda *a: dataclasses.replace(
         real(*a), num_envs=2, rollout_len=8, hidden=(8,), eval_episodes=2, eval_every=1))
-    assert st.main(["--steps", "32", "--seeds", "2", "--envs", "sar", "--algos", "pem_happo",
-                    "--baseline-episodes", "4", "--out", str(tmp_path / "res"), "--runs", str(tmp_path / "runs"),
-                    "--no-progress"]) == 0
-    res = json.loads((tmp_path / "res" / "sar_study.json").read_text())
+    argv = ["--steps", "32", "--seeds", "2", "--envs", "sar", "--algos", "pem_happo", "--variants", "default",
+            "--baseline-episodes", "4", "--out", str(tmp_path / "res"), "--runs", str(tmp_path / "runs"),
+            "--no-progress"]
+    assert st.main(argv) == 0
+    res = json.loads((tmp_path / "res" / "sar_fig3.json").read_text())
     (row,) = res["runs"]
-    b = res["baselines"]["sar"]
-    assert row["final_mean"] == pytest.approx(np.mean(row["final_per_seed"]))
-    assert row["goal_applies"] and res["goal"]["verdict"] == st.goal_verdict(row["final_mean"], b["scripted"]["mean"])
+    assert row["final_mean"] == pytest.approx(np.mean(row["final_per_seed"])) and row["variant"] == "default"
+    assert res["complete"] and res["goals"]["verdicts"]["sar"] == st.goal_verdicts([row], ["sar"])["sar"]
     assert len(row["curve_env_steps"]) == 2 and np.asarray(row["curve_eval_normalized_return"]).shape == (2, 2)
-    assert 0 <= b["random"]["mean"] <= 1 and 0 <= b["scripted"]["mean"] <= 1
+    for k in st.DIAGNOSTICS:
+        assert np.asarray(row[f"curve_{k}"]).shape == (2, 2), k
     out = capsys.readouterr().out
-    assert f"| sar | PEM+HAPPO | 32 | 2 | {row['final_mean']:.3f} ± {row['final_ci95']:.3f} |" in out
-    assert (tmp_path / "res" / "sar_study.png").stat().st_size > 0
+    assert f"| sar | PEM+HAPPO | default | 32 | 2 | {row['final_mean']:.3f} ± {row['final_ci95']:.3f} |" in out
+    for name in ("sar_fig3.png", "sar_fig3_diagnostics.png"):
+        assert (tmp_path / "res" / name).stat().st_size > 0
+    assert st.main(argv + ["--resume"]) == 0
+    assert "kept from" in capsys.readouterr().out
+
+
+def test_shaping_discount_must_match_the_trainers():
+    from pemjax.config import ConfigError, load_config
+    with pytest.raises(ConfigError, match=r"set env_kwargs.shape_gamma=0.95"):
+        load_config("sar", "happo", {"gamma": 0.95, "env_kwargs": {"shape_approach": 0.5, "shape_gamma": 0.99}})
+    cfg = load_config("sar", "happo", {"gamma": 0.95, "env_kwargs": {"shape_approach": 0.5, "shape_gamma": 0.95}})
+    assert cfg.env_kwargs["shape_gamma"] == 0.95
+    # without shaping the env's shape_gamma is unused and not checked
+    load_config("sar", "happo", {"gamma": 0.95, "env_kwargs": {"shape_approach": 0.0, "shape_progress": 0.0,
+                                                                 "shape_coverage": 0.0}})

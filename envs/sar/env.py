@@ -23,9 +23,27 @@ One step, in this order (every number below is a constructor argument):
    ``detect_reward`` per victim newly detected, minus ``collision_penalty`` per UAV pair whose
    bodies overlap, minus ``obstacle_penalty`` per UAV pushed out of an obstacle.
 
+8. optional potential-based shaping (Ng et al., 1999), off by default: the reward gains
+   ``shape_gamma * phi(s') - phi(s)`` with ``phi(s') = 0`` when ``s'`` is terminal, and
+
+       phi(s) = sum over detected, unrescued victims v of
+                    shape_approach * max_r max(0, 1 - d(r, v) / shape_radius)
+                  + shape_progress * max_r progress(r, v) / rescue_steps
+                + shape_coverage * (fraction of the fine coverage cells seen)
+
+   (r: rescuers). A rescued victim leaves the sum, so its term is 0 again once it is rescued
+   (weights with ``shape_approach + shape_progress < rescue_reward`` keep the rescue step itself
+   rewarding). With ``shape_gamma`` equal to the trainer's discount the optimal policies are those of the
+   unshaped task; the metric below never includes shaping.
+
 Terminated (all agents) when every victim is rescued; truncated at ``max_steps`` when not
 terminated. ``info["normalized_return"]`` = rescued / n_victims on every step (the paper's metric
-when read at the episode end).
+when read at the episode end). Diagnostics in ``info`` (all as of this step, counted from the
+episode start; ``episode_metrics`` names them, and the trainer's evaluation reports each at the
+episode end as ``eval_<name>``): ``detected_fraction`` (victims detected / n_victims),
+``reached_fraction`` (victims a rescuer has been within ``rescue_radius`` of after their
+detection), ``collisions`` (overlapping pairs summed over steps), ``obstacle_hits`` (push-outs)
+and ``task_return`` (the unshaped team reward summed over steps).
 
 Observation of each agent (world coordinates, sizes differ by role; N = agents, V = victims,
 G = ``coverage_grid``)::
@@ -38,6 +56,11 @@ G = ``coverage_grid``)::
 
     scout:   7 + 2(N-1) + 4V + G^2     (defaults: 7 + 6 + 24 + 16 = 53)
     rescuer: 7 + 2(N-1) + 5V           (defaults: 7 + 6 + 30      = 43)
+
+``victim_order="nearest"`` (default ``"fixed"``: victim index order) sorts each agent's victim
+slots: the detected, unrescued victims first, nearest to that agent first, then the rescued ones,
+then the undetected ones (each group in victim index order). Same numbers, same size; slot 0 is then
+always the agent's closest open target.
 
 Observations are zero-padded to the larger role (``obs_mask`` says which entries are real).
 Obstacles are not observed (agents learn them through the penalty); the critic sees them.
@@ -97,6 +120,12 @@ class SARState:
     visited: jax.Array
     #: steps taken in this episode
     step: jax.Array
+    #: ``[V]`` victims a rescuer has been within ``rescue_radius`` of while detected (diagnostic)
+    reached: jax.Array
+    #: this episode's overlapping-pair count, push-out count and unshaped team reward so far
+    collisions: jax.Array
+    obstacle_hits: jax.Array
+    task_return: jax.Array
 
 
 def _positive(name: str, value: Any, integer: bool = False, allow_zero: bool = False) -> None:
@@ -123,7 +152,9 @@ class SearchAndRescue(MultiAgentEnv):
                  collision_penalty: float = 0.05, obstacle_penalty: float = 0.05,
                  base: Tuple[float, float] = (-0.9, -0.9), start_jitter: float = 0.1,
                  coverage_grid: int = 4, coverage_subcells: int = 4, victim_tries: int = 8,
-                 global_state_kind: str = "team"):
+                 global_state_kind: str = "team", victim_order: str = "fixed",
+                 shape_approach: float = 0.0, shape_progress: float = 0.0, shape_coverage: float = 0.0,
+                 shape_radius: float = 1.0, shape_gamma: float = 0.99):
         for name, value in (("n_scouts", n_scouts), ("n_rescuers", n_rescuers), ("n_victims", n_victims),
                             ("max_steps", max_steps), ("rescue_steps", rescue_steps),
                             ("coverage_grid", coverage_grid), ("coverage_subcells", coverage_subcells),
@@ -140,8 +171,13 @@ class SearchAndRescue(MultiAgentEnv):
             _positive(name, value)
         for name, value in (("rescue_reward", rescue_reward), ("detect_reward", detect_reward),
                             ("collision_penalty", collision_penalty), ("obstacle_penalty", obstacle_penalty),
-                            ("start_jitter", start_jitter)):
+                            ("start_jitter", start_jitter), ("shape_approach", shape_approach),
+                            ("shape_progress", shape_progress), ("shape_coverage", shape_coverage)):
             _positive(name, value, allow_zero=True)
+        _positive("shape_radius", shape_radius)
+        if isinstance(shape_gamma, bool) or not isinstance(shape_gamma, (int, float, np.number)) \
+                or not 0.0 < float(shape_gamma) <= 1.0:
+            raise ValueError(f"sar: shape_gamma must lie in (0, 1] (set it to the trainer's gamma); got {shape_gamma!r}")
         if not 0.0 <= float(damping) < 1.0:
             raise ValueError(f"sar: damping must lie in [0, 1); got {damping!r}")
         if obstacle_radius_min > obstacle_radius_max:
@@ -149,6 +185,8 @@ class SearchAndRescue(MultiAgentEnv):
                              f"obstacle_radius_max ({obstacle_radius_max})")
         if len(tuple(base)) != 2 or not all(-1.0 <= float(b) <= 1.0 for b in base):
             raise ValueError(f"sar: base must be two numbers in [-1, 1] (units of the arena half-width); got {base!r}")
+        if victim_order not in ("fixed", "nearest"):
+            raise ValueError(f"sar: victim_order must be 'fixed' or 'nearest'; got {victim_order!r}")
         if global_state_kind not in ("team", "obs"):
             raise ValueError(f"sar: global_state_kind must be 'team' or 'obs'; got {global_state_kind!r}")
         if max(scout_radius, rescuer_radius) >= arena:
@@ -180,6 +218,11 @@ class SearchAndRescue(MultiAgentEnv):
         self.coverage_grid, self.coverage_subcells = int(coverage_grid), int(coverage_subcells)
         self.victim_tries = int(victim_tries)
         self.global_state_kind = global_state_kind
+        self.victim_order = victim_order
+        self.shape_approach, self.shape_progress = float(shape_approach), float(shape_progress)
+        self.shape_coverage, self.shape_radius = float(shape_coverage), float(shape_radius)
+        self.shape_gamma = float(shape_gamma)
+        self.shaped = bool(self.shape_approach or self.shape_progress or self.shape_coverage)
         # obstacles keep this far from cell borders: a push-out (which lands PUSH_EPS outside a
         # disk) then never reaches a wall or another obstacle
         self._margin = float(margin)
@@ -204,6 +247,9 @@ class SearchAndRescue(MultiAgentEnv):
         self.obs_dims = (self.scout_obs_dim,) * s + (self.rescuer_obs_dim,) * r
         self.action_dims = ((2,) * s + (3,) * r) if self.continuous else ((5,) * s + (6,) * r)
         self.action_low, self.action_high = -1.0, 1.0
+
+    #: ``info`` entries the trainer's evaluation reports at each episode's end (``eval_<name>``)
+    episode_metrics = ("detected_fraction", "reached_fraction", "collisions", "obstacle_hits", "task_return")
 
     # ---- metadata -----------------------------------------------------------------------------
     @property
@@ -246,7 +292,9 @@ class SearchAndRescue(MultiAgentEnv):
                          victim_pos=victims, detected=jnp.zeros((self.n_victims,), bool),
                          rescued=jnp.zeros((self.n_victims,), bool),
                          progress=jnp.zeros((self.n_rescuers, self.n_victims), jnp.int32),
-                         visited=jnp.zeros((f, f), bool), step=jnp.zeros((), jnp.int32))
+                         visited=jnp.zeros((f, f), bool), step=jnp.zeros((), jnp.int32),
+                         reached=jnp.zeros((self.n_victims,), bool), collisions=jnp.zeros((), jnp.int32),
+                         obstacle_hits=jnp.zeros((), jnp.int32), task_return=jnp.zeros((), jnp.float32))
         detected, visited = self._sense(state.pos, state.detected, state.visited, victims)
         state = state.replace(detected=detected, visited=visited)
         return self.observe(state), state
@@ -270,6 +318,17 @@ class SearchAndRescue(MultiAgentEnv):
         dy2 = jnp.square(jnp.asarray(self._cell_coords)[None] - pos[:, 1:2])
         cells = jnp.any(dy2[:, :, None] + dx2[:, None, :] <= sensor2[:, None, None], axis=0)
         return detected | seen, visited | cells
+
+    def potential(self, state: SARState) -> jax.Array:
+        """The shaping potential phi(state) of the module docstring (0 with shaping off)."""
+        rescuers = state.pos[self.n_scouts:]
+        d = _dist(rescuers[:, None, :], state.victim_pos[None])                      # [R, V]
+        close = jnp.max(jnp.maximum(0.0, 1.0 - d / self.shape_radius), axis=0)
+        prog = jnp.max(state.progress, axis=0).astype(jnp.float32) / self.rescue_steps
+        open_ = (state.detected & ~state.rescued).astype(jnp.float32)
+        seen = jnp.mean(state.visited.astype(jnp.float32))
+        return (jnp.sum(open_ * (self.shape_approach * close + self.shape_progress * prog))
+                + self.shape_coverage * seen)
 
     def step(self, key: jax.Array, state: SARState, actions: jax.Array):
         del key  # the dynamics are deterministic
@@ -301,14 +360,26 @@ class SearchAndRescue(MultiAgentEnv):
         collisions = jnp.sum(jnp.triu(overlap, k=1))
         team = (self.rescue_reward * jnp.sum(newly_rescued) + self.detect_reward * jnp.sum(newly_detected)
                 - self.collision_penalty * collisions - self.obstacle_penalty * n_inside)
+        reached = state.reached | (jnp.any(close, axis=0) & detected)
+        old = state
         state = state.replace(pos=pos, vel=vel, detected=detected, rescued=rescued, progress=progress,
-                              visited=visited, step=state.step + 1)
+                              visited=visited, step=state.step + 1, reached=reached,
+                              collisions=state.collisions + collisions.astype(jnp.int32),
+                              obstacle_hits=state.obstacle_hits + n_inside.astype(jnp.int32),
+                              task_return=state.task_return + team)
         n = self.num_agents
         all_rescued = jnp.all(rescued)
+        shaped = team
+        if self.shaped:
+            shaped = team + jnp.where(all_rescued, 0.0, self.shape_gamma * self.potential(state)) - self.potential(old)
         terminated = jnp.full((n,), all_rescued)
         truncated = jnp.full((n,), (state.step >= self.max_steps) & ~all_rescued)
-        reward = jnp.full((n,), team, jnp.float32)
-        info = {"normalized_return": jnp.mean(rescued.astype(jnp.float32))}
+        reward = jnp.full((n,), shaped, jnp.float32)
+        v = float(self.n_victims)
+        info = {"normalized_return": jnp.mean(rescued.astype(jnp.float32)),
+                "detected_fraction": jnp.sum(detected) / v, "reached_fraction": jnp.sum(reached) / v,
+                "collisions": state.collisions, "obstacle_hits": state.obstacle_hits,
+                "task_return": state.task_return}
         return self.observe(state), state, reward, terminated, truncated, info
 
     # ---- observations -------------------------------------------------------------------------
@@ -328,7 +399,15 @@ class SearchAndRescue(MultiAgentEnv):
         def slots(pos, *extra):  # [A, V, 4 or 5] victim slots seen from ``pos`` [A, 2]
             rel = (state.victim_pos[None] - pos[:, None, :]) * det[None, :, None]
             flags = [jnp.broadcast_to(x, rel.shape[:2])[..., None] for x in (det, res) + extra]
-            return jnp.concatenate([rel] + flags, -1).reshape(pos.shape[0], -1)
+            out = jnp.concatenate([rel] + flags, -1)
+            if self.victim_order == "nearest":
+                # group 0 open (detected, unrescued) by distance, 1 rescued, 2 undetected; stable
+                group = jnp.where(res > 0, 1.0, jnp.where(det > 0, 0.0, 2.0))
+                dist = jnp.sqrt(jnp.sum(jnp.square(rel), -1))                      # [A, V], < 4 arena
+                order = jnp.argsort(group[None] * 16.0 * self.arena + jnp.where(group[None] == 0, dist, 0.0),
+                                    axis=1, stable=True)
+                out = jnp.take_along_axis(out, order[:, :, None], axis=1)
+            return out.reshape(pos.shape[0], -1)
 
         # written into one zero buffer (in-place slice updates): cheaper than concatenate + pad
         out = jnp.zeros((n, self.obs_dim), jnp.float32).at[:, :common.shape[1]].set(common)
