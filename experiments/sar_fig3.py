@@ -80,7 +80,7 @@ def parse_args(argv=None):
     p.add_argument("--variants", default="default,no-shaping,fixed-order",
                    help="comma-separated, from: " + ", ".join(VARIANTS) + " (default: default,no-shaping,fixed-order)")
     p.add_argument("--resume", action="store_true", help="keep the finished cells of an earlier sar_fig3.json "
-                   "made with the same --steps and --seeds")
+                   "made with the same --seeds (whatever their --steps: each row records its budget)")
     p.add_argument("--out", default=str(_study.ROOT / "experiments" / "results"),
                    help="directory for sar_fig3.json / .png (default experiments/results)")
     p.add_argument("--runs", default=str(_study.ROOT / "runs" / "sar_fig3"),
@@ -239,7 +239,8 @@ def main(argv=None) -> int:
         base[env] = baselines(env, a.baseline_episodes)
         print(f"== {env} baselines ({a.baseline_episodes} episodes): "
               + ", ".join(f"{k} {v['mean']:.3f} ± {v['ci95']:.3f}" for k, v in base[env].items()), flush=True)
-    rows = _study.previous_rows(json_path, a, fail) if a.resume else []
+    # cells of other budgets may stay (each row records its steps per seed); the seed count must match
+    rows = _study.previous_rows(json_path, a, fail, keys=("seeds",)) if a.resume else []
 
     def save(rows, complete):
         result = {"goals": {"min_normalized_return": GOALS, "algos": list(GOAL_ALGOS),

@@ -461,7 +461,9 @@ def _validate_offpolicy(cfg: Config, env) -> None:
 
 def env_defaults(env: str) -> Dict[str, Any]:
     """The per-environment config file (``configs/<env>.toml``, with ``|`` written ``_`` so that
-    ``humanoid_9|8`` reads ``humanoid_9_8.toml``), or {} when there is none."""
+    ``humanoid_9|8`` reads ``humanoid_9_8.toml``), or {} when there is none. A file with
+    ``extends = "<other env>"`` starts from that env's file; its own keys win, key by key inside
+    the ``[pem]``, ``[env_kwargs]`` and ``[algo.<name>]`` tables."""
     path = CONFIG_DIR / f"{env.replace('|', '_')}.toml"
     if not path.exists():
         return {}
@@ -469,11 +471,17 @@ def env_defaults(env: str) -> Dict[str, Any]:
         data = tomllib.load(f)
     base = data.pop("extends", None)
     if base:
+        # tables merge key by key with the base file's: [pem], [env_kwargs] and each [algo.<name>]
         merged = env_defaults(base)
         pem = {**merged.get("pem", {}), **data.pop("pem", {})}
+        env_kwargs = {**merged.get("env_kwargs", {}), **data.pop("env_kwargs", {})}
+        algo = dict(merged.get("algo", {}))
+        for name, table in data.pop("algo", {}).items():
+            algo[name] = {**algo.get(name, {}), **table}
         merged.update(data)
-        if pem:
-            merged["pem"] = pem
+        for key, table in (("pem", pem), ("env_kwargs", env_kwargs), ("algo", algo)):
+            if table:
+                merged[key] = table
         return merged
     return data
 

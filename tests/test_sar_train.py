@@ -53,6 +53,17 @@ def test_sar_variants_inherit_the_sar_file():
         assert diff - {"env"} <= set(own), (env, diff)
 
 
+def test_extending_files_merge_tables_key_by_key():
+    """sar_discrete's own [algo.qmix] keeps sar's [algo.qmix] keys it does not set; env_kwargs come
+    from sar; its actor_lr applies to the on-policy algorithms only where not overridden."""
+    from pemjax.config import env_defaults
+    disc_q = load_config("sar_discrete", "qmix")
+    assert disc_q.buffer_size == env_defaults("sar")["algo"]["qmix"]["buffer_size"] == 200_000
+    assert disc_q.checkpoint_every == 500
+    assert disc_q.actor_lr == 5e-4 and load_config("sar_discrete", "pem_mappo").actor_lr == 4e-3
+    assert load_config("sar_discrete", "happo").env_kwargs == load_config("sar", "happo").env_kwargs
+
+
 # ---- training through the real trainer -------------------------------------------------------
 def _check_eval(ev, cfg, n_victims=6):
     norm = np.asarray(ev["eval_normalized_return"])
@@ -62,6 +73,10 @@ def _check_eval(ev, cfg, n_victims=6):
     counts = norm * cfg.eval_episodes * n_victims
     np.testing.assert_allclose(counts, np.round(counts), atol=1e-3)
     assert np.all(np.isfinite(np.asarray(ev["eval_return"])))
+    # the env's diagnostics: every rescued victim was reached, every reached one detected
+    reached, detected = np.asarray(ev["eval_reached_fraction"]), np.asarray(ev["eval_detected_fraction"])
+    assert np.all(norm <= reached + 1e-6) and np.all(reached <= detected + 1e-6) and np.all(detected <= 1.0)
+    assert np.all(np.asarray(ev["eval_collisions"]) >= 0) and np.all(np.asarray(ev["eval_obstacle_hits"]) >= 0)
 
 
 @pytest.mark.parametrize("env,algo", [("sar", "pem_happo"), pytest.param("sar_discrete", "pem_mappo",
