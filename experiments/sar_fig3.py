@@ -241,6 +241,8 @@ def main(argv=None) -> int:
               + ", ".join(f"{k} {v['mean']:.3f} ± {v['ci95']:.3f}" for k, v in base[env].items()), flush=True)
     # cells of other budgets may stay (each row records its steps per seed); the seed count must match
     rows = _study.previous_rows(json_path, a, fail, keys=("seeds",)) if a.resume else []
+    if rows:  # the kept rows' envs keep their baselines (measured by the earlier run) for the figures
+        base = {**json.loads(json_path.read_text()).get("baselines", {}), **base}
 
     def save(rows, complete):
         result = {"goals": {"min_normalized_return": GOALS, "algos": list(GOAL_ALGOS),

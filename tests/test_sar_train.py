@@ -468,6 +468,10 @@ def test_study_tiny_run(tmp_path, monkeypatch, capsys):
         assert (tmp_path / "res" / name).stat().st_size > 0
     assert st.main(argv + ["--resume"]) == 0
     assert "kept from" in capsys.readouterr().out
+    # a resumed run over another env keeps the first env's row and baselines in the JSON and figures
+    assert st.main([*argv[:5], "sar_discrete", *argv[6:], "--resume"]) == 0
+    res = json.loads((tmp_path / "res" / "sar_fig3.json").read_text())
+    assert {r["env"] for r in res["runs"]} == {"sar", "sar_discrete"} and set(res["baselines"]) == {"sar", "sar_discrete"}
 
 
 def test_shaping_discount_must_match_the_trainers():
