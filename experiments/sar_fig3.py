@@ -180,6 +180,21 @@ def results_table(rows: Sequence[Dict[str, Any]], base: Dict[str, Dict[str, Dict
     return "\n".join(lines)
 
 
+def pem_comparisons(rows: Sequence[Dict[str, Any]]):
+    """P(PEM+X's final normalized return > X's) with its bootstrap 95% CI and the difference of the
+    mean finals, per env, over the ``default`` variant's cells."""
+    import numpy as np
+    finals = {(r["env"], r["algo"]): np.asarray(r["final_per_seed"], np.float64)
+              for r in rows if r["variant"] == "default"}
+    return _study.pem_comparisons(finals, list(dict.fromkeys(r["env"] for r in rows)))
+
+
+def comparison_lines(comps) -> list:
+    return [f"P({_study.label(c['pem'])} > {_study.label(c['base'])}) on {c['env']}: {c['p']:.2f} "
+            f"[{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}], final difference {c['final_diff']:+.3f} ({c['seeds']} seeds each)"
+            for c in comps]
+
+
 def plot_curves(rows, base, path: Path) -> None:
     def decorate(ax, env):
         for name, style in (("scripted", "--"), ("random", ":")):
@@ -253,7 +268,7 @@ def main(argv=None) -> int:
                   "xla_flags": os.environ.get("XLA_FLAGS", ""),
                   "config_note": "per-env defaults from pemjax/configs/<env>.toml; total_steps and seeds set "
                                  "here, and each variant's env keywords: " + json.dumps(VARIANTS),
-                  "baselines": base, "runs": rows}
+                  "baselines": base, "runs": rows, "pem_comparisons": pem_comparisons(rows)}
         write_json(json_path, result)
         plot_curves(rows, base, out_dir / "sar_fig3.png")
         plot_diagnostics(rows, out_dir / "sar_fig3_diagnostics.png")
@@ -268,6 +283,8 @@ def main(argv=None) -> int:
     print(results_table(rows, base))
     for env, verdict in goal_verdicts(rows, a.envs).items():
         print(f"goal {env}: {verdict}")
+    for line in comparison_lines(pem_comparisons(rows)):
+        print(line)
     print(f"wrote {json_path}, {out_dir / 'sar_fig3.png'} and {out_dir / 'sar_fig3_diagnostics.png'}")
     return 0
 

@@ -290,7 +290,9 @@ def _apply(base, overrides: Mapping[str, Any], prefix: str = ""):
         elif key == "env_kwargs":
             if not isinstance(value, Mapping):
                 _fail(full, value, "expected a table of environment keywords")
-            changes[key] = dict(value)
+            # key by key over the keywords already set (the env file's), like pem.*: an override
+            # of one keyword keeps the others
+            changes[key] = {**dict(changes.get(key, base.env_kwargs)), **dict(value)}
         elif key == "sweep":
             changes[key] = _parse_sweep(value)
         elif key == "hidden":

@@ -62,6 +62,9 @@ def test_extending_files_merge_tables_key_by_key():
     assert disc_q.checkpoint_every == 500
     assert disc_q.actor_lr == 5e-4 and load_config("sar_discrete", "pem_mappo").actor_lr == 4e-3
     assert load_config("sar_discrete", "happo").env_kwargs == load_config("sar", "happo").env_kwargs
+    # an env_kwargs override sets its keywords and keeps the file's others (as pem.* does)
+    one = load_config("sar", "happo", {"env_kwargs": {"victim_order": "fixed"}}).env_kwargs
+    assert one == {**load_config("sar", "happo").env_kwargs, "victim_order": "fixed"}
 
 
 # ---- training through the real trainer -------------------------------------------------------
@@ -441,6 +444,17 @@ def test_study_goal_verdicts_take_the_best_pem_variant():
     assert v["sar"].startswith("met (best: PEM+HAPPO (no-shaping) 0.850")
     assert v["sar_discrete"].startswith("missed by 0.100")
     assert verdicts([row("sar", "mappo", 0.95)], ["sar"]) == {}
+
+
+def test_study_pem_comparisons_use_the_default_variant():
+    st = _study()
+    row = lambda algo, finals, v="default": {"env": "sar", "algo": algo, "variant": v, "final_per_seed": finals}
+    comps = st.pem_comparisons([row("pem_happo", [0.9, 0.8, 0.95, 0.85]), row("happo", [0.5, 0.6, 0.4, 0.7]),
+                                row("happo", [1.0, 1.0, 1.0, 1.0], "no-shaping")])
+    (c,) = comps
+    assert (c["pem"], c["base"], c["env"], c["seeds"]) == ("pem_happo", "happo", "sar", 4)
+    assert c["p"] == 1.0 and c["final_diff"] == pytest.approx(0.875 - 0.55)
+    assert st.comparison_lines(comps)[0].startswith("P(PEM+HAPPO > HAPPO) on sar: 1.00")
 
 
 @pytest.mark.slow
