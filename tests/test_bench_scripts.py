@@ -1,5 +1,5 @@
-"""Smoke tests of benchmarks/bench_train.py, bench_env.py, bench_brax_backends.py and the experiment scripts
-(learning_check, mamujoco_study, mamujoco_baselines; sar_study's are in test_sar_train.py): bad arguments are one-line errors (exit 2) before
+"""Smoke tests of benchmarks/bench_train.py, bench_env.py, bench_brax_backends.py, profile_train.py and the
+experiment scripts (learning_check, mamujoco_study, mamujoco_baselines; sar_fig3's are in test_sar_train.py): bad arguments are one-line errors (exit 2) before
 anything compiles; one minuscule run of each prints its table and writes its JSON (one jit
 compile each, tiny shapes; the MA-MuJoCo one is slow and needs brax)."""
 import dataclasses
@@ -62,6 +62,9 @@ def _load(rel: str):
     ("benchmarks/bench_brax_backends.py", ["--task", "spread"], "unknown task 'spread'"),
     ("benchmarks/bench_brax_backends.py", ["--backends", "generalized,warp"], "unknown backend 'warp'"),
     ("benchmarks/bench_brax_backends.py", ["--reps", "0"], "must be positive"),
+    ("benchmarks/profile_train.py", ["--epochs", "5"], "two or more"),
+    ("benchmarks/profile_train.py", ["--epochs", "1,x"], "whole numbers"),
+    ("benchmarks/profile_train.py", ["--seeds", "0"], "positive"),
 ])
 def test_bad_arguments_are_one_line_errors(script, argv, needle, capsys):
     mod = _load(script)
@@ -295,3 +298,15 @@ def test_mamujoco_study_tiny_run(tmp_path, monkeypatch, capsys):
     with pytest.raises(SystemExit) as exc:  # a different budget cannot be resumed into the same table
         ms.main([a if a != "16" else "32" for a in argv])
     assert exc.value.code == 2 and "was made with --steps 16 --seeds 2" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_profile_train_tiny_run(capsys):
+    mod = _load("benchmarks/profile_train.py")
+    assert mod.main(["--seeds", "1", "--iterations", "2", "--epochs", "1,2", "--set", "num_envs=2",
+                     "--set", "rollout_len=8", "--set", "hidden=8", "--set", "eval_every=1",
+                     "--set", "eval_episodes=2"]) == 0
+    out = capsys.readouterr().out
+    assert "env alone:" in out and "1 epoch(s):" in out and "2 epoch(s):" in out and "split at the config's" in out
+    with pytest.raises(SystemExit):
+        mod.main(["--algo", "masac", "--seeds", "1"])
