@@ -124,6 +124,13 @@ def shaping_of(cfg) -> str:
     return "on" if any(float(cfg.env_kwargs.get(k, 0.0)) for k in SHAPING_KEYS) else "off"
 
 
+def variant_of(cfg) -> str:
+    """The variant a config is, read from its env keywords (shaping on/off x victim order)."""
+    order = cfg.env_kwargs.get("victim_order", "fixed")
+    return {("on", "nearest"): "default", ("off", "nearest"): "no-shaping",
+            ("on", "fixed"): "fixed-order", ("off", "fixed"): "plain"}[(shaping_of(cfg), order)]
+
+
 def baselines(env_name: str, episodes: int, seed: int = 0) -> Dict[str, Dict[str, float]]:
     """Scripted and uniform-random policies' normalized return (mean, 95% CI half-width)."""
     import jax
@@ -235,9 +242,9 @@ def plot_diagnostics(rows, path: Path) -> None:
     save_figure(fig, path)
 
 
-def run_one(cfg, variant: str, runs_root: Path, progress: bool) -> Dict[str, Any]:
+def run_one(cfg, runs_root: Path, progress: bool) -> Dict[str, Any]:
     row = _study.train_row(cfg, runs_root, progress, "eval_normalized_return", extra_curves=DIAGNOSTICS)
-    row["variant"], row["shaping"] = variant, shaping_of(cfg)
+    row["variant"], row["shaping"] = variant_of(cfg), shaping_of(cfg)
     row["victim_order"] = cfg.env_kwargs.get("victim_order", "fixed")
     row["env_kwargs"] = dict(cfg.env_kwargs)
     return row
@@ -273,9 +280,7 @@ def main(argv=None) -> int:
         plot_curves(rows, base, out_dir / "sar_fig3.png")
         plot_diagnostics(rows, out_dir / "sar_fig3_diagnostics.png")
 
-    variant_of = {id(cfg): cell[2] for cell, cfg in a.configs.items()}
-    rows = _study.run_cells(a, json_path, rows,
-                            lambda cfg: run_one(cfg, variant_of[id(cfg)], runs_root, not a.no_progress),
+    rows = _study.run_cells(a, json_path, rows, lambda cfg: run_one(cfg, runs_root, not a.no_progress),
                             lambda r: f"final {r['final_mean']:.3f} ± {r['final_ci95']:.3f} "
                                       f"({r['variant']}, {r['wall_s']:.0f} s)",
                             save, key=lambda r: (r["env"], r["algo"], r["variant"]))

@@ -425,8 +425,9 @@ def test_study_cells_follow_the_action_spaces_and_variants():
     assert set(a.configs) == {("sar", "masac", "plain"), ("sar", "pem_mappo", "plain"),
                               ("sar_discrete", "ddqn", "plain"), ("sar_discrete", "pem_mappo", "plain")}
     assert set(a.skipped) == {("sar", "ddqn"), ("sar_discrete", "masac")}
-    for (env, algo, _), cfg in a.configs.items():
+    for (env, algo, variant), cfg in a.configs.items():
         assert st.shaping_of(cfg) == "off" and cfg.env_kwargs["victim_order"] == "fixed"
+        assert st.variant_of(cfg) == variant
         assert cfg.env == env and cfg.algo == algo
     # the config file turns both options on; each variant switches one off
     on = st.config_for("sar", "pem_mappo", 1000, 2)
