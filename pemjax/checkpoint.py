@@ -67,25 +67,44 @@ def latest(ckpt_dir: Path) -> Optional[int]:
 
 def save(ckpt_dir: Path, iteration: int, state: Any, meta: Dict[str, Any]) -> Path:
     """Save ``state`` (any pytree of arrays) and JSON ``meta`` as checkpoint ``iteration``; then
-    write its manifest and prune to the newest ``KEEP``. Returns the checkpoint directory."""
+    write its manifest and prune to the newest ``KEEP``. Returns the checkpoint directory.
+
+    In a distributed run every process calls this with the same arguments: orbax writes each
+    process's shards; process 0 alone cleans up, writes the manifest (once all processes are done)
+    and prunes, and every process returns only after the manifest exists."""
     import orbax.checkpoint as ocp
 
+    from pemjax import distributed as dist
+
     ckpt_dir = Path(ckpt_dir).absolute()
-    ckpt_dir.mkdir(parents=True, exist_ok=True)
     path = ckpt_dir / str(iteration)
-    if path.exists():  # a leftover of a crash before its manifest was written: not a valid checkpoint
-        _manifest_path(ckpt_dir, iteration).unlink(missing_ok=True)
-        shutil.rmtree(path)
+    main = dist.is_main()
+    if main:
+        ckpt_dir.mkdir(parents=True, exist_ok=True)
+        if path.exists():  # a leftover of a crash before its manifest was written: not a valid checkpoint
+            _manifest_path(ckpt_dir, iteration).unlink(missing_ok=True)
+            shutil.rmtree(path)
+    dist.barrier(f"checkpoint {iteration}: ready")
     with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
         ckptr.save(path, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
                                                  meta=ocp.args.JsonSave({**meta, "iteration": int(iteration)})))
-    write_json(_manifest_path(ckpt_dir, iteration),
-               {"format": MANIFEST_FORMAT, "iteration": int(iteration), "files": _hash_tree(path)},
-               indent=1, sort_keys=True)
-    for old in valid_iterations(ckpt_dir)[:-KEEP]:
-        _manifest_path(ckpt_dir, old).unlink(missing_ok=True)
-        shutil.rmtree(ckpt_dir / str(old), ignore_errors=True)
+    dist.barrier(f"checkpoint {iteration}: written")
+    if main:
+        write_json(_manifest_path(ckpt_dir, iteration),
+                   {"format": MANIFEST_FORMAT, "iteration": int(iteration), "processes": dist.processes(),
+                    "files": _hash_tree(path)}, indent=1, sort_keys=True)
+        for old in valid_iterations(ckpt_dir)[:-KEEP]:
+            _manifest_path(ckpt_dir, old).unlink(missing_ok=True)
+            shutil.rmtree(ckpt_dir / str(old), ignore_errors=True)
+    dist.barrier(f"checkpoint {iteration}: manifest")
     return path
+
+
+def processes_of(ckpt_dir: Path, iteration: int) -> int:
+    """How many processes wrote checkpoint ``iteration`` (1 for checkpoints of a single process and
+    for manifests older than the field); call after ``verify``."""
+    manifest = json.loads(_manifest_path(Path(ckpt_dir), iteration).read_text())
+    return int(manifest.get("processes", 1))
 
 
 def verify(ckpt_dir: Path, iteration: int) -> None:

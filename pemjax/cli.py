@@ -3,10 +3,12 @@
 Every bad input (unknown env/algo/PEM mode, impossible value, unknown key, a ``--resume`` directory
 whose config differs or whose checkpoint is damaged) is one line on stderr and exit status 2,
 before anything compiles or is written. A NaN/inf loss, gradient or parameter stops training with
-one line and exit status 3; the last good checkpoint stays intact."""
+one line and exit status 3; the last good checkpoint stays intact. In a distributed run
+(``--distributed``), a process that loses another stops with one line and exit status 4."""
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -62,6 +64,20 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", default=None, metavar="RUN_DIR",
                    help="continue a killed run from its newest checkpoint (its config.json is used; any "
                         "other option given must agree with it)")
+    d = t.add_argument_group("distributed (one training over several processes or hosts; see docs/SCALING.md)")
+    d.add_argument("--distributed", action="store_true",
+                   help="join a multi-process run: start this same command once per process; runs are sharded "
+                        "over the devices of all processes, process 0 writes the run directory (which must be "
+                        "on a file system all processes share)")
+    d.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="address of process 0 (default $JAX_COORDINATOR_ADDRESS, else detected under SLURM/MPI)")
+    d.add_argument("--num-processes", type=int, default=None, metavar="N",
+                   help="number of processes (default $JAX_NUM_PROCESSES, else detected)")
+    d.add_argument("--process-id", type=int, default=None, metavar="I",
+                   help="this process's id, 0..N-1 (default $JAX_PROCESS_ID, else detected)")
+    d.add_argument("--heartbeat-timeout", type=int, default=None, metavar="S",
+                   help="seconds without a heartbeat after which a hung process is declared dead and the run "
+                        "stops (default 60); a process that dies is noticed at the next chunk's end")
     c = sub.add_parser("compare", help="compare run directories: final and mean evaluation with CIs, IQM, "
                                         "probability of improvement, curves")
     c.add_argument("run_dirs", nargs="+", help="runs/<time>_<env>_<algo>/ directories (the first is the baseline)")
@@ -156,7 +172,25 @@ def _resume_config(args, flat: dict):
     return saved
 
 
+def _join(args) -> None:
+    """``--distributed``: join the run (before anything touches a device)."""
+    given = [o for o, v in (("--coordinator", args.coordinator), ("--num-processes", args.num_processes),
+                            ("--process-id", args.process_id), ("--heartbeat-timeout", args.heartbeat_timeout))
+             if v is not None]
+    if not args.distributed:
+        if given:
+            raise ConfigError(f"{given[0]} only applies to a distributed run; add --distributed")
+        return
+    from pemjax import distributed as dist
+    try:
+        dist.initialize(args.coordinator, args.num_processes, args.process_id,
+                        heartbeat_timeout=args.heartbeat_timeout or dist.HEARTBEAT_TIMEOUT_S)
+    except dist.DistributedError as e:
+        raise ConfigError(f"distributed: {e}") from None
+
+
 def _train(args, **run_kwargs) -> int:
+    _join(args)
     flat = _overrides(args)
     if args.resume:
         cfg = _resume_config(args, flat)
@@ -178,12 +212,23 @@ def _train(args, **run_kwargs) -> int:
                                                                 mode=args.wandb_mode))
     if makers:
         run_kwargs = {**run_kwargs, "loggers": [*run_kwargs.get("loggers", ()), *makers]}
+    from pemjax.distributed import PEER_LOST_STATUS, PeerLost, is_main
     try:
         res = run_training(cfg, out_root=Path(args.out), progress=not args.no_progress, plot=not args.no_plot,
                            resume=Path(args.resume) if args.resume else None, **run_kwargs)
     except NonFiniteError as e:
         print(f"pemjax: error: {e}", file=sys.stderr)
         return 3
+    except PeerLost as e:
+        # exit now: JAX's shutdown barrier would wait for the lost process, then abort
+        print(f"pemjax: error: {e}", file=sys.stderr)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(PEER_LOST_STATUS)
+    if not is_main():
+        import jax
+        print(f"done: process {jax.process_index()} of {jax.process_count()} | {res['run_dir']}")
+        return 0
     s = res["summary"]
     seeds = f"{s['seeds']} seed" + ("s" if s["seeds"] != 1 else "")
     for p in s.get("sweep_points", []):   # a sweep: one line per point, then the done line

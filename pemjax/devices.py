@@ -1,6 +1,7 @@
 """Where the runs of a training live: one run per (sweep point, seed), the run axis sharded across
-the visible devices. Run r is sweep point r // seeds and seed r % seeds; every point uses the same
-per-seed keys (common random numbers), so a point's seed s equals a separate run of that seed."""
+the devices (of every process, in a distributed run: ``pemjax.distributed``). Run r is sweep point
+r // seeds and seed r % seeds; every point uses the same per-seed keys (common random numbers), so
+a point's seed s equals a separate run of that seed."""
 from __future__ import annotations
 
 import sys
@@ -8,17 +9,32 @@ import sys
 import jax
 import numpy as np
 
-from pemjax.config import Config
+from pemjax.config import Config, ConfigError
 
 
 def run_sharding(cfg: Config):
     """A ``NamedSharding`` of the run axis over all devices, or None (one device, or a run count
-    that is not a multiple of the device count)."""
+    that is not a multiple of the device count in a single process). In a distributed run the runs
+    must divide evenly over the devices of all processes: otherwise a one-line ``ConfigError``."""
     n_dev = jax.device_count()
     if n_dev > 1 and cfg.num_runs % n_dev == 0:
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
         return NamedSharding(Mesh(np.array(jax.devices()), ("run",)), PartitionSpec("run"))
+    if jax.process_count() > 1:
+        raise ConfigError(f"config: {cfg.num_runs} runs (seeds x sweep points) do not divide over the {n_dev} "
+                          f"devices of {jax.process_count()} processes; use a multiple of {n_dev} seeds")
     return None
+
+
+def _place(cfg: Config, values):
+    """Host ``values`` (equal on every process) on the run sharding, when there is one."""
+    sharding = run_sharding(cfg)
+    if sharding is None:
+        return values
+    if jax.process_count() > 1:
+        from pemjax.distributed import to_global
+        return to_global(values, sharding)
+    return jax.device_put(values, sharding)
 
 
 def seed_keys(cfg: Config):
@@ -28,17 +44,14 @@ def seed_keys(cfg: Config):
     points = cfg.num_runs // cfg.seeds
     if points > 1:
         keys = jax.numpy.tile(keys, (points, 1))
-    sharding = run_sharding(cfg)
-    if sharding is not None:
-        keys = jax.device_put(keys, sharding)
-    elif jax.device_count() > 1:
+    if run_sharding(cfg) is None and jax.device_count() > 1:
         print(f"note: {jax.device_count()} devices but {cfg.num_runs} runs (seeds x sweep points) is not a "
               f"multiple; running on one device", file=sys.stderr)
-    return keys
+    return _place(cfg, np.asarray(keys) if jax.process_count() > 1 else keys)
 
 
 def run_ids(cfg: Config):
     """``arange(runs)`` on the run sharding (the chunk function's second argument)."""
-    ids = jax.numpy.arange(cfg.num_runs)
-    sharding = run_sharding(cfg)
-    return ids if sharding is None else jax.device_put(ids, sharding)
+    return _place(cfg, np.arange(cfg.num_runs, dtype=np.int32) if jax.process_count() > 1
+                  else jax.numpy.arange(cfg.num_runs))
+

@@ -41,16 +41,18 @@ class MetricsLog:
     a crash leaves the previous or the new file, never a torn one. On resume (``start`` > 0) it is
     cut back to the checkpoint's iteration (a crash after a chunk's metrics but before its
     checkpoint) after checking that every (iteration, run) up to it is there exactly once; a
-    damaged file is a ``CheckpointError``."""
+    damaged file is a ``CheckpointError``. ``write=False`` (the other processes of a distributed
+    run) reads the file but never changes it."""
 
-    def __init__(self, path: Optional[Path], seeds: int, start: int = 0, points: int = 1):
+    def __init__(self, path: Optional[Path], seeds: int, start: int = 0, points: int = 1, write: bool = True):
         self.path, self.seeds, self.points = path, seeds, points
+        self.write = write and path is not None
         self.evals: Dict[int, Dict[int, Dict[str, Any]]] = {}    # iteration -> run -> eval row
         if path is None or not path.exists():
             if start and path is not None:
                 raise CheckpointError(f"{path} is missing but the checkpoint is at iteration {start}; "
                                       f"cannot resume without the metrics of iterations 1..{start}")
-            if path is not None:
+            if self.write:
                 atomic_write(path, "")
             return
         kept, seen = [], set()
@@ -75,7 +77,8 @@ class MetricsLog:
             raise CheckpointError(f"{path} does not hold every (iteration, seed) up to the checkpoint's iteration "
                                   f"{start} (first missing or extra: iteration {it} {self.describe(run)}); "
                                   f"the run directory is damaged")
-        atomic_write(path, "".join(line + "\n" for line in kept))
+        if self.write:
+            atomic_write(path, "".join(line + "\n" for line in kept))
 
     def describe(self, run: int) -> str:
         """``"seed s"``, or ``"point p seed s"`` in a sweep."""
@@ -100,7 +103,7 @@ class MetricsLog:
                 if self.points > 1:
                     row["point"] = point
                 lines.append(json.dumps(row, sort_keys=True) + "\n")
-        if self.path is not None:
+        if self.write:
             atomic_append(self.path, lines)
 
     @property

@@ -16,14 +16,18 @@ from pemjax.config import Config
 
 
 class Progress:
-    """Progress of a run; an iteration counts once every run (seed x sweep point) has reported it.
+    """Progress of a run; an iteration counts once every run (seed x sweep point) that this process
+    holds (all of them, unless the run is distributed) has reported it.
     Shows env steps/s (all runs), the mean training return of the iteration and the last evaluation.
 
     On a terminal (``stderr`` is a tty) a tqdm bar; otherwise (a log file, CI) one line at every
     tenth of the run, so that a log holds about ten lines instead of a redraw per iteration."""
 
-    def __init__(self, cfg: Config, steps_per_iteration: int, initial: int = 0, interactive: Optional[bool] = None):
+    def __init__(self, cfg: Config, steps_per_iteration: int, initial: int = 0, interactive: Optional[bool] = None,
+                 runs_here: Optional[int] = None):
         self.cfg, self.steps_per_iteration = cfg, steps_per_iteration
+        # the runs whose callbacks this process receives (its share, in a distributed run)
+        self.runs_here = cfg.num_runs if runs_here is None else runs_here
         self.counts: Dict[int, int] = {}
         self.returns: Dict[int, list] = {}
         self.lock = threading.Lock()
@@ -48,7 +52,7 @@ class Progress:
             self.counts[it] = self.counts.get(it, 0) + 1
             if math.isfinite(ret):
                 self.returns.setdefault(it, []).append(ret)
-            if self.counts[it] < self.cfg.num_runs:
+            if self.counts[it] < self.runs_here:
                 return
             del self.counts[it]
             rets = self.returns.pop(it, [])

@@ -13,6 +13,7 @@ import jax
 import numpy as np
 
 from pemjax import checkpoint as ckpt
+from pemjax import distributed as dist
 from pemjax import guard, report
 from pemjax.atomic import atomic_write
 from pemjax.config import Config, ConfigError
@@ -53,16 +54,20 @@ def _available_memory() -> Optional[int]:
 
 def check_memory(cfg: Config, state_shapes) -> None:
     """Print the training state's size when it is large (replay buffers) and refuse, with the
-    figure, a run whose state alone would not fit in the memory available."""
+    figure, a run whose state alone would not fit in the memory available (this process's share
+    of the runs, in a distributed run)."""
     total = sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(state_shapes))
     per_run = total / cfg.num_runs
+    runs = cfg.num_runs // dist.processes()
+    here = f"{runs} runs" if dist.processes() == 1 else f"this process's {runs} runs"
+    total = per_run * runs
     if total > 256 * 2 ** 20:
         print(f"training state: {per_run / 2 ** 20:,.0f} MiB per run, {total / 2 ** 30:.2f} GiB for "
-              f"{cfg.num_runs} runs (replay buffers included)", file=sys.stderr)
+              f"{here} (replay buffers included)", file=sys.stderr)
     available = _available_memory()
     if available is not None and total > 0.9 * available:
         raise ConfigError(f"config: the training state needs {total / 2 ** 30:.2f} GiB ({per_run / 2 ** 20:,.0f} MiB "
-                          f"per run x {cfg.num_runs} runs) but {available / 2 ** 30:.2f} GiB are available; lower "
+                          f"per run x {here}) but {available / 2 ** 30:.2f} GiB are available; lower "
                           f"buffer_size, seeds or num_envs")
 
 
@@ -70,7 +75,7 @@ def _restore(chunks: CompiledChunks, ckpt_dir: Path, start: int, keys, cfg: Conf
     """The stacked state of checkpoint ``start`` and its meta, onto the run's seed sharding."""
     target = ckpt.abstract_like(jax.eval_shape(chunks.init, keys), run_sharding(cfg))
     state, meta = ckpt.restore(ckpt_dir, start, target)
-    held = int(np.asarray(state.iteration)[0])
+    held = int(dist.local_first(state.iteration))
     if held != start:
         raise ckpt.CheckpointError(f"checkpoint {ckpt_dir / str(start)} holds iteration {held}, not {start}; "
                                    f"the run directory is damaged")
@@ -97,26 +102,42 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
     # dispatch (jax-ml/jax#25861); chunks are long compiled calls, so turn it off.
     jax.config.update("jax_cpu_enable_async_dispatch", False)
     t_start = time.perf_counter()
+    main = dist.is_main()   # in a distributed run only process 0 writes files, shows progress, logs
     run_dir = Path(resume) if resume is not None else None
     start = (ckpt.latest(run_dir / "checkpoints") or 0) if run_dir else 0
+    with dist.collective("start-up"):
+        start = dist.broadcast_int(start)   # process 0's view of the run directory decides
     if start:
         ckpt.verify(run_dir / "checkpoints", start)   # before anything is rewritten
+        wrote = ckpt.processes_of(run_dir / "checkpoints", start)
+        if wrote != dist.processes():
+            raise ConfigError(f"resume: checkpoint {start} of {run_dir} was written by {wrote} process"
+                              f"{'es' if wrote > 1 else ''} but this run has {dist.processes()}; resume it with "
+                              f"{wrote} process{'es' if wrote > 1 else ''}")
     bar: Optional[Progress] = None   # opened once the run directory exists; the callback reads it then
-    engine = Engine(cfg, callback=(lambda *a: bar(*a)) if progress else None, wrap_step=wrap_step, family=family)
+    # every process compiles the same program (the callback included); only process 0 shows it
+    engine = Engine(cfg, callback=(lambda *a: bar is not None and bar(*a)) if progress else None,
+                    wrap_step=wrap_step, family=family)
     chunks = CompiledChunks(engine, run_sharding(cfg))   # env, networks, validation: fails before any file
     check_memory(cfg, jax.eval_shape(chunks.init, seed_keys(cfg)))
     if run_dir is None and out_root is not None:
-        run_dir = new_run_dir(out_root, cfg)
-        atomic_write(run_dir / "config.json", cfg.to_json())
+        run_dir = new_run_dir(out_root, cfg) if main else None
+        with dist.collective("start-up"):
+            run_dir = Path(dist.broadcast_text(str(run_dir) if main else ""))
+        if main:
+            atomic_write(run_dir / "config.json", cfg.to_json())
     ckpt_dir = run_dir / "checkpoints" if run_dir else None
     checkpointing = run_dir is not None and cfg.chunk_iterations > 0
 
     keys, ids = seed_keys(cfg), run_ids(cfg)
     state, meta = _restore(chunks, ckpt_dir, start, keys, cfg) if start else (chunks.init(keys), {})
-    log = MetricsLog(run_dir / "metrics.jsonl" if run_dir else None, cfg.seeds, start, len(cfg.sweep_points()))
-    dashboards = [make(run_dir, cfg, start * engine.algo.steps_per_iteration) for make in loggers] if run_dir else []
-    if progress:
-        bar = Progress(cfg, engine.algo.steps_per_iteration, initial=start)
+    log = MetricsLog(run_dir / "metrics.jsonl" if run_dir else None, cfg.seeds, start, len(cfg.sweep_points()),
+                     write=main)
+    dashboards = ([make(run_dir, cfg, start * engine.algo.steps_per_iteration) for make in loggers]
+                  if run_dir and main else [])
+    if progress and main:
+        bar = Progress(cfg, engine.algo.steps_per_iteration, initial=start,
+                       runs_here=cfg.num_runs // dist.processes())
         bar.last_eval = log.last_eval_return
     plan = chunk_plan(cfg, start)
     run_s, n_done, mets = 0.0, 0, []
@@ -125,8 +146,9 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
             fn = chunks.compiled(state, ids, n_blocks, rem)   # compiles once per chunk shape
             t0 = time.perf_counter()
             state, met, ev = jax.block_until_ready(fn(state, ids))
-            run_s += time.perf_counter() - t0
-            met, ev = jax.device_get((met, ev))
+            with dist.collective(f"chunk {c}'s metrics", run_dir):
+                met, ev = dist.gather((met, ev))
+            run_s += time.perf_counter() - t0   # the chunk is done once its metrics are here (all processes')
             guard.check(met, engine.algo.guarded, ckpt.latest(ckpt_dir) if checkpointing else None, ckpt_dir,
                         log.describe)
             log.append(met, ev)
@@ -139,9 +161,10 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
             for event in events:
                 event("metrics", c)
             if checkpointing:
-                ckpt.save(ckpt_dir, int(np.asarray(state.iteration)[0]), state,
-                          {"run_time_s": meta.get("run_time_s", 0.0) + run_s,
-                           "compile_time_s": meta.get("compile_time_s", 0.0) + chunks.compile_time_s})
+                with dist.collective(f"chunk {c}'s checkpoint", run_dir):
+                    ckpt.save(ckpt_dir, int(dist.local_first(state.iteration)), state,
+                              {"run_time_s": meta.get("run_time_s", 0.0) + run_s,
+                               "compile_time_s": meta.get("compile_time_s", 0.0) + chunks.compile_time_s})
                 for event in events:
                     event("checkpoint", c)
     finally:
@@ -157,15 +180,18 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
         run_time_s=run_s,
         # None when a resumed run had nothing left to do
         steps_per_second=n_done * steps * cfg.num_runs / run_s if run_s > 0 else None,
-        resumed_from_iteration=start, chunks=len(plan), devices=jax.device_count(), platform=jax.default_backend())
+        resumed_from_iteration=start, chunks=len(plan), devices=jax.device_count(), processes=dist.processes(),
+        platform=jax.default_backend())
     if run_dir:
         import json
 
         import flax.serialization
-        atomic_write(run_dir / "params.msgpack",
-                     flax.serialization.to_bytes(jax.device_get(jax.vmap(engine.algo.export)(state))))
-        atomic_write(run_dir / "summary.json", json.dumps(summary, indent=2))
-        if plot:
-            report.plot_curve(ev, cfg, run_dir / "curve.png")
+        with dist.collective("the final parameters", run_dir):
+            params = dist.gather(jax.vmap(engine.algo.export)(state))
+        if main:
+            atomic_write(run_dir / "params.msgpack", flax.serialization.to_bytes(params))
+            atomic_write(run_dir / "summary.json", json.dumps(summary, indent=2))
+            if plot:
+                report.plot_curve(ev, cfg, run_dir / "curve.png")
     metrics = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=1), *mets) if mets else {}
     return {"summary": summary, "run_dir": run_dir, "output": {"state": state, "metrics": metrics, "eval": ev}}

@@ -17,6 +17,7 @@ The CLI runs the same chunk function over several chunks so that it can checkpoi
 from __future__ import annotations
 
 import time
+from functools import partial
 from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import jax
@@ -255,9 +256,15 @@ class CompiledChunks:
     def __init__(self, engine: Engine, sharding=None):
         self.engine = engine
         hp = engine.hparams()
-        self.hp = hp if sharding is None else jax.device_put(hp, sharding)
-        init = jax.jit(jax.vmap(engine.init))
-        self.init = (lambda keys: init(keys, self.hp)) if hp else jax.jit(jax.vmap(engine.init))
+        if sharding is not None and hp:
+            from pemjax.distributed import to_global
+            hp = to_global(jax.device_get(hp), sharding) if jax.process_count() > 1 else jax.device_put(hp, sharding)
+        self.hp = hp
+        # every input and output has the run axis first: with a sharding, pin all of them to it, so
+        # that a chunk's output state is exactly the next chunk's expected input
+        self._jit = jax.jit if sharding is None else partial(jax.jit, in_shardings=sharding, out_shardings=sharding)
+        init = self._jit(jax.vmap(engine.init))
+        self.init = (lambda keys: init(keys, self.hp)) if hp else init
         self._compiled: Dict[Tuple[int, int], Any] = {}
         self.compile_time_s = 0.0
 
@@ -266,10 +273,10 @@ class CompiledChunks:
             t0 = time.perf_counter()
             chunk = self.engine.chunk(n_blocks, rem)
             if self.hp:
-                fn = jax.jit(jax.vmap(chunk)).lower(state, run_ids, self.hp).compile()
+                fn = self._jit(jax.vmap(chunk)).lower(state, run_ids, self.hp).compile()
                 self._compiled[(n_blocks, rem)] = lambda s, i: fn(s, i, self.hp)
             else:
-                self._compiled[(n_blocks, rem)] = jax.jit(jax.vmap(chunk)).lower(state, run_ids).compile()
+                self._compiled[(n_blocks, rem)] = self._jit(jax.vmap(chunk)).lower(state, run_ids).compile()
             self.compile_time_s += time.perf_counter() - t0
         return self._compiled[(n_blocks, rem)]
 
