@@ -16,7 +16,7 @@ SEEDS ?= 4
 STEPS ?=
 TRAIN_ARGS ?=
 
-.PHONY: setup setup-brax setup-pz122 test test-slow train resume bench-env bench-mamujoco bench-train bench-sweep render clean help
+.PHONY: setup setup-brax setup-pz122 test test-slow train resume bench-env bench-mamujoco bench-train bench-sweep bench-distributed render clean help
 
 help:
 	@echo "make train ENV=spread [ALGO=pem_happo SEEDS=4 STEPS=2000000]   train (creates .venv)"
@@ -26,6 +26,7 @@ help:
 	@echo "make resume RUN=runs/<time>_<env>_<algo>                       continue a killed run"
 	@echo "make bench-env | bench-train | bench-mamujoco                   throughput benchmarks"
 	@echo "make bench-sweep                                                a vmapped beta sweep vs separate runs"
+	@echo "make bench-distributed                                          1 vs 2 processes (jax.distributed, loopback)"
 	@echo "make setup                                                      install .venv only"
 
 $(STAMP): pyproject.toml
@@ -87,6 +88,10 @@ bench-train: $(STAMP) $(PEERS)/.installed
 
 bench-sweep: $(STAMP)
 	$(PY) benchmarks/bench_sweep.py $(BENCH_ARGS)
+
+# one training over 1 and 2 processes on this host (loopback): what distributing costs (docs/SCALING.md)
+bench-distributed: $(STAMP)
+	$(PY) benchmarks/bench_distributed.py $(BENCH_ARGS)
 
 clean:
 	rm -rf $(VENV) $(PEERS) $(PZ122) build *.egg-info

@@ -1,7 +1,9 @@
 """The host loop of a training run: chunks of the engine, and after each one the small pieces
 that look at it (NaN guard, metrics log, progress bar, checkpoint); then summary, parameters and
 curve. Every file is written atomically (``pemjax.atomic``). The runs are the config's seeds, times
-its sweep points (``pemjax.devices``)."""
+its sweep points (``pemjax.devices``). In a distributed run (``pemjax.distributed``) every process
+runs this loop on its share of the runs; each chunk's metrics are gathered to all of them, and
+process 0 alone writes the run directory (checkpoints: every process its shards)."""
 from __future__ import annotations
 
 import sys

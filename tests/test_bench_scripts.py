@@ -34,6 +34,10 @@ def _load(rel: str):
     ("benchmarks/bench_sweep.py", ["--values", "0.9"], "at least two"),
     ("benchmarks/bench_sweep.py", ["--values", "a,b"], "comma-separated numbers"),
     ("benchmarks/bench_sweep.py", ["--steps", "0"], ">= 1"),
+    ("benchmarks/bench_distributed.py", ["--processes", "1,x"], "comma-separated whole numbers"),
+    ("benchmarks/bench_distributed.py", ["--processes", "0,2"], "process counts >= 1"),
+    ("benchmarks/bench_distributed.py", ["--seeds", "3"], "multiple of every process count (not of 2)"),
+    ("benchmarks/bench_distributed.py", ["--steps", "0.5"], "whole number"),
     ("experiments/learning_check.py", ["--envs", "spread,moon"], "unknown 'moon'"),
     ("experiments/learning_check.py", ["--algos", "ppo"], "unknown 'ppo'"),
     ("experiments/learning_check.py", ["--steps", "0"], ">= 1"),
@@ -134,6 +138,19 @@ def test_bench_train_tiny_run(tmp_path, capsys):
     assert "| harl-mpe-offpolicy | QMIX | 2 |" in stdout
     assert res["machine"]["jax_version"] == jax.__version__ and res["machine"]["backend"] == jax.default_backend()
     assert all(g["status"] in ("not measured", "n/a (configs changed by --set)") for g in res["goals"])
+
+
+@pytest.mark.slow   # three training processes; the distributed results themselves: tests/test_distributed.py
+def test_bench_distributed_tiny_run(tmp_path, capsys):
+    out = tmp_path / "dist.json"
+    tiny = ["--set=num_envs=2", "--set=rollout_len=8", "--set=hidden=[8]", "--set=eval_episodes=2",
+            "--set=eval_every=2"]
+    assert _load("benchmarks/bench_distributed.py").main(["--seeds", "1", "--per-process", "--steps", "64",
+                                                          "--out", str(out), *tiny]) == 0
+    res = json.loads(out.read_text())
+    assert [(r["processes"], r["seeds"]) for r in res["rows"]] == [(1, 1), (2, 2)]
+    assert all(r["env_steps_per_s"] > 0 and r["wall_s"] > r["run_s"] for r in res["rows"])
+    assert "| 2 | 2 |" in capsys.readouterr().out
 
 
 @pytest.mark.slow   # 3 compiles; that a sweep point equals its separate run is in tests/test_train.py

@@ -82,6 +82,16 @@ def runs(tmp_path_factory):
     stdout, stderr = p.communicate(timeout=600)
     assert p.returncode == 0, stderr[-3000:]
     out["one"] = _only_run(tmp / "one")
+    # one process, two (emulated) devices, several chunks: the single-node multi-device case
+    flags = os.environ.get("XLA_FLAGS", "")
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count=2".strip()
+    try:
+        p = start_cli(ARGS + ["--seeds", "4", "--out", str(tmp / "devices")], tmp / "cache_devices", production=False)
+    finally:
+        os.environ["XLA_FLAGS"] = flags
+    stdout, stderr = p.communicate(timeout=600)
+    assert p.returncode == 0, stderr[-3000:]
+    out["devices"] = _only_run(tmp / "devices")
     # two processes of 2 seeds each, uninterrupted
     res = _wait(_start_group(tmp / "two", cache, 4))
     assert [r[0] for r in res] == [0, 0], [r[2][-3000:] for r in res]
@@ -127,6 +137,15 @@ def test_two_processes_equal_one(runs):
         for key in ra:    # every metric and evaluation of every (iteration, seed); null = no episode ended
             a, b = (np.array(r[key], dtype=float) if r[key] is not None else np.nan for r in (ra, rb))
             np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5, equal_nan=True, err_msg=key)
+
+
+def test_two_devices_of_one_process_equal_one(runs):
+    """Seeds sharded over two local devices through every chunk (each chunk's output state is the
+    next chunk's input, on the same sharding)."""
+    s = json.loads((runs["devices"] / "summary.json").read_text())
+    assert s["devices"] == 2 and s["processes"] == 1 and s["chunks"] == 3
+    for a, b in zip(jax.tree_util.tree_leaves(_params(runs["one"])), jax.tree_util.tree_leaves(_params(runs["devices"]))):
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
 
 
 def test_only_process_zero_writes_and_reports(runs, tmp_path):
