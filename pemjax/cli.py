@@ -76,8 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--process-id", type=int, default=None, metavar="I",
                    help="this process's id, 0..N-1 (default $JAX_PROCESS_ID, else detected)")
     d.add_argument("--heartbeat-timeout", type=int, default=None, metavar="S",
-                   help="seconds without a heartbeat after which a hung process is declared dead and the run "
-                        "stops (default 60); a process that dies is noticed at the next chunk's end")
+                   help="seconds without a heartbeat from a process (it died, or its host or network did) after "
+                        "which JAX's coordination service stops the others (default 60); one waiting for a "
+                        "process that died notices at once")
     c = sub.add_parser("compare", help="compare run directories: final and mean evaluation with CIs, IQM, "
                                         "probability of improvement, curves")
     c.add_argument("run_dirs", nargs="+", help="runs/<time>_<env>_<algo>/ directories (the first is the baseline)")
@@ -184,7 +185,8 @@ def _join(args) -> None:
     from pemjax import distributed as dist
     try:
         dist.initialize(args.coordinator, args.num_processes, args.process_id,
-                        heartbeat_timeout=args.heartbeat_timeout or dist.HEARTBEAT_TIMEOUT_S)
+                        heartbeat_timeout=dist.HEARTBEAT_TIMEOUT_S if args.heartbeat_timeout is None
+                        else args.heartbeat_timeout)
     except dist.DistributedError as e:
         raise ConfigError(f"distributed: {e}") from None
 
@@ -200,8 +202,9 @@ def _train(args, **run_kwargs) -> int:
         print(cfg.to_json())
         return 0
     from pemjax import loggers as L
+    from pemjax.distributed import PEER_LOST_STATUS, PeerLost, is_main
     from pemjax.runner import NonFiniteError, run_training
-    for name in args.loggers:   # a missing extra is a one-line error before anything is built
+    for name in args.loggers if is_main() else ():   # a missing extra: one line before anything is built
         L.check_available(name)
     makers = []
     if "tensorboard" in args.loggers:
@@ -212,7 +215,6 @@ def _train(args, **run_kwargs) -> int:
                                                                 mode=args.wandb_mode))
     if makers:
         run_kwargs = {**run_kwargs, "loggers": [*run_kwargs.get("loggers", ()), *makers]}
-    from pemjax.distributed import PEER_LOST_STATUS, PeerLost, is_main
     try:
         res = run_training(cfg, out_root=Path(args.out), progress=not args.no_progress, plot=not args.no_plot,
                            resume=Path(args.resume) if args.resume else None, **run_kwargs)
@@ -220,11 +222,8 @@ def _train(args, **run_kwargs) -> int:
         print(f"pemjax: error: {e}", file=sys.stderr)
         return 3
     except PeerLost as e:
-        # exit now: JAX's shutdown barrier would wait for the lost process, then abort
         print(f"pemjax: error: {e}", file=sys.stderr)
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(PEER_LOST_STATUS)
+        return PEER_LOST_STATUS
     if not is_main():
         import jax
         print(f"done: process {jax.process_index()} of {jax.process_count()} | {res['run_dir']}")
@@ -257,6 +256,30 @@ def main(argv=None, **run_kwargs) -> int:
     """``run_kwargs`` (``events``, ``wrap_step``) go to ``pemjax.runner.run_training`` for
     ``train``: the extension points a program that drives the CLI can hook into."""
     args = build_parser().parse_args(argv)
+    if args.command == "train" and args.distributed:
+        return _exit_distributed(lambda: _main(args, run_kwargs))
+    return _main(args, run_kwargs)
+
+
+def _exit_distributed(run) -> int:
+    """A process of a distributed run that fails (or loses a peer) exits at once with its status:
+    JAX's shutdown at exit would wait for the other processes (up to minutes) while they wait for
+    this one in their next collective; exiting closes its connections, so they stop too."""
+    import traceback
+    try:
+        rc = run()
+    except BaseException:
+        traceback.print_exc()
+        rc = 1
+    from pemjax.distributed import joined
+    if rc != 0 and joined():
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    return rc
+
+
+def _main(args, run_kwargs) -> int:
     try:
         if args.command == "train":
             return _train(args, **run_kwargs)

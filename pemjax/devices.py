@@ -22,7 +22,7 @@ def run_sharding(cfg: Config):
         return NamedSharding(Mesh(np.array(jax.devices()), ("run",)), PartitionSpec("run"))
     if jax.process_count() > 1:
         raise ConfigError(f"config: {cfg.num_runs} runs (seeds x sweep points) do not divide over the {n_dev} "
-                          f"devices of {jax.process_count()} processes; use a multiple of {n_dev} seeds")
+                          f"devices of {jax.process_count()} processes; make seeds x sweep points a multiple of {n_dev}")
     return None
 
 

@@ -12,12 +12,16 @@ processes and this process's id from its arguments, else from ``JAX_COORDINATOR_
 ``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID``; what is still missing JAX detects from the cluster
 (SLURM, Open MPI, Kubernetes). CPU processes exchange data through gloo over TCP.
 
-A process that dies is noticed by the others at their next collective (the gather after a chunk,
-a checkpoint barrier): the peer's TCP connection closes and ``PeerLost`` is raised with one line
-naming the fix; the CLI prints it and exits at once (status 4) instead of waiting in JAX's shutdown
-barrier. A process that hangs without dying is caught by the coordination service's heartbeat
-(``heartbeat_timeout`` seconds), which terminates the survivors. The newest checkpoint with a
-manifest stays valid either way (it counts only once every process has written it)."""
+A process that dies while the others wait for it in a collective (the gather after a chunk, a
+checkpoint barrier) closes its connections: each survivor raises ``PeerLost``, one line naming the
+fix, and the CLI exits at once (status 4) instead of waiting in JAX's shutdown barrier. A process
+that dies while the others compute a chunk is noticed by JAX's coordination service (at once for
+the coordinator, after ``heartbeat_timeout`` seconds for another process), which terminates the
+survivors with its own message. A process that fails on its own (a bad file, a full disk) exits at
+once too (``pemjax.cli``), so the others stop at their next collective. A process that hangs
+while its runtime still sends heartbeats is not detected: the others wait for it. The newest
+checkpoint with a manifest stays valid in every case (it counts only once every process has
+written it)."""
 from __future__ import annotations
 
 import os
@@ -26,6 +30,8 @@ from typing import Any, Optional
 
 import jax
 import numpy as np
+
+from pemjax.config import ConfigError
 
 #: exit status of the CLI when another process of a distributed run stopped
 PEER_LOST_STATUS = 4
@@ -37,8 +43,16 @@ class PeerLost(RuntimeError):
     """Another process of a distributed run stopped (killed, crashed or unreachable)."""
 
 
-class DistributedError(RuntimeError):
+class DistributedError(ConfigError):
     """A distributed run that cannot start (missing or impossible settings, no coordinator)."""
+
+
+_joined = False
+
+
+def joined() -> bool:
+    """Whether this process has joined a distributed run (``initialize`` succeeded)."""
+    return _joined
 
 
 def _env_int(name: str) -> Optional[int]:
@@ -71,10 +85,12 @@ def initialize(coordinator: Optional[str] = None, num_processes: Optional[int] =
                                f"(ids are 0..{num_processes - 1})")
     if heartbeat_timeout < 1:
         raise DistributedError(f"heartbeat timeout {heartbeat_timeout} s must be at least 1 s")
+    global _joined
     try:
         jax.distributed.initialize(coordinator, num_processes, process_id,
                                    initialization_timeout=init_timeout,
                                    heartbeat_timeout_seconds=heartbeat_timeout)
+        _joined = True
     except (ValueError, TypeError) as e:   # settings JAX could neither read nor detect
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise DistributedError(f"cannot start the distributed run ({first}); give --coordinator HOST:PORT, "
@@ -95,10 +111,21 @@ def is_main() -> bool:
     return jax.process_index() == 0
 
 
+#: what the runtime's errors say when the other side of a collective or barrier is gone (gloo's
+#: TCP pairs, the coordination service's RPCs and barriers)
+_PEER_MARKERS = ("gloo", "connection", "barrier", "deadline_exceeded", "unavailable", "coordination", "heartbeat",
+                 "socket closed", "peer")
+
+
+def _is_peer_failure(e: BaseException) -> bool:
+    return isinstance(e, Exception) and any(m in str(e).lower() for m in _PEER_MARKERS)
+
+
 @contextmanager
 def collective(what: str, run_dir=None):
-    """Turn any failure of a cross-process step (``what``) into ``PeerLost``: in a distributed run
-    it means another process is gone. A no-op in a single process."""
+    """Turn a failure of a cross-process step (``what``: a gather, a barrier, a checkpoint) that
+    the runtime reports as a lost peer into ``PeerLost``; any other error (a full disk, a bug)
+    passes through as it is. A no-op in a single process."""
     if processes() == 1:
         yield
         return
@@ -107,6 +134,8 @@ def collective(what: str, run_dir=None):
     except PeerLost:
         raise
     except Exception as e:
+        if not _is_peer_failure(e):
+            raise
         first = str(e).strip().splitlines()[0][:160] if str(e).strip() else type(e).__name__
         where = (f"; the newest checkpoint in {run_dir}/checkpoints is intact: resume with `--resume {run_dir}` "
                  f"on all {processes()} processes") if run_dir else ""

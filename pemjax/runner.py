@@ -117,15 +117,18 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
                               f"{'es' if wrote > 1 else ''} but this run has {dist.processes()}; resume it with "
                               f"{wrote} process{'es' if wrote > 1 else ''}")
     bar: Optional[Progress] = None   # opened once the run directory exists; the callback reads it then
-    # every process compiles the same program (the callback included); only process 0 shows it
-    engine = Engine(cfg, callback=(lambda *a: bar is not None and bar(*a)) if progress else None,
+    # a distributed run's chunks carry no per-iteration callback (under a sharded jit it would run on
+    # device 0, moving every run's metrics there each iteration): its bar advances once per chunk
+    distributed = dist.processes() > 1
+    engine = Engine(cfg, callback=(lambda *a: bar(*a)) if progress and not distributed else None,
                     wrap_step=wrap_step, family=family)
     chunks = CompiledChunks(engine, run_sharding(cfg))   # env, networks, validation: fails before any file
     check_memory(cfg, jax.eval_shape(chunks.init, seed_keys(cfg)))
     if run_dir is None and out_root is not None:
         run_dir = new_run_dir(out_root, cfg) if main else None
-        with dist.collective("start-up"):
-            run_dir = Path(dist.broadcast_text(str(run_dir) if main else ""))
+        if distributed:   # process 0's name for it, absolute: the other processes may start elsewhere
+            with dist.collective("start-up"):
+                run_dir = Path(dist.broadcast_text(str(run_dir.absolute()) if main else ""))
         if main:
             atomic_write(run_dir / "config.json", cfg.to_json())
     ckpt_dir = run_dir / "checkpoints" if run_dir else None
@@ -133,13 +136,17 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
 
     keys, ids = seed_keys(cfg), run_ids(cfg)
     state, meta = _restore(chunks, ckpt_dir, start, keys, cfg) if start else (chunks.init(keys), {})
-    log = MetricsLog(run_dir / "metrics.jsonl" if run_dir else None, cfg.seeds, start, len(cfg.sweep_points()),
-                     write=main)
+    log_path = run_dir / "metrics.jsonl" if run_dir else None
+    if main:   # on resume process 0 cuts the file back to the checkpoint; the others read it afterwards
+        log = MetricsLog(log_path, cfg.seeds, start, len(cfg.sweep_points()))
+    with dist.collective("start-up", run_dir):
+        dist.barrier("metrics log")
+    if not main:
+        log = MetricsLog(log_path, cfg.seeds, start, len(cfg.sweep_points()), write=False)
     dashboards = ([make(run_dir, cfg, start * engine.algo.steps_per_iteration) for make in loggers]
                   if run_dir and main else [])
     if progress and main:
-        bar = Progress(cfg, engine.algo.steps_per_iteration, initial=start,
-                       runs_here=cfg.num_runs // dist.processes())
+        bar = Progress(cfg, engine.algo.steps_per_iteration, initial=start)
         bar.last_eval = log.last_eval_return
     plan = chunk_plan(cfg, start)
     run_s, n_done, mets = 0.0, 0, []
@@ -148,9 +155,13 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
             fn = chunks.compiled(state, ids, n_blocks, rem)   # compiles once per chunk shape
             t0 = time.perf_counter()
             state, met, ev = jax.block_until_ready(fn(state, ids))
-            with dist.collective(f"chunk {c}'s metrics", run_dir):
-                met, ev = dist.gather((met, ev))
-            run_s += time.perf_counter() - t0   # the chunk is done once its metrics are here (all processes')
+            if distributed:
+                with dist.collective(f"the metrics up to iteration {int(dist.local_first(state.iteration))}", run_dir):
+                    met, ev = dist.gather((met, ev))
+                run_s += time.perf_counter() - t0   # the chunk is done once every process's metrics are here
+            else:
+                run_s += time.perf_counter() - t0
+                met, ev = jax.device_get((met, ev))
             guard.check(met, engine.algo.guarded, ckpt.latest(ckpt_dir) if checkpointing else None, ckpt_dir,
                         log.describe)
             log.append(met, ev)
@@ -160,11 +171,14 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
             n_done += int(np.asarray(met["iteration"]).shape[1])
             if bar is not None:
                 bar.last_eval = log.last_eval_return
+                if distributed:
+                    bar.chunk(met)
             for event in events:
                 event("metrics", c)
             if checkpointing:
-                with dist.collective(f"chunk {c}'s checkpoint", run_dir):
-                    ckpt.save(ckpt_dir, int(dist.local_first(state.iteration)), state,
+                it = int(dist.local_first(state.iteration))
+                with dist.collective(f"checkpoint {it}", run_dir):
+                    ckpt.save(ckpt_dir, it, state,
                               {"run_time_s": meta.get("run_time_s", 0.0) + run_s,
                                "compile_time_s": meta.get("compile_time_s", 0.0) + chunks.compile_time_s})
                 for event in events:

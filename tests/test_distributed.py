@@ -39,11 +39,13 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-def _start_group(out: Path, cache: Path, seeds: int, n: int = 2, kill: dict = None, resume: Path = None):
+def _start_group(out: Path, cache: Path, seeds: int, n: int = 2, kill: dict = None, resume: Path = None,
+                 progress: bool = False):
     """``n`` processes of one distributed run (``kill``: {process id: event})."""
     port, kill = _port(), kill or {}
     extra = ["--resume", str(resume)] if resume else []
-    return [start_cli(ARGS + ["--seeds", str(seeds), "--out", str(out), *extra, "--distributed",
+    args = ARGS if not progress else [a for a in ARGS if a != "--no-progress"]
+    return [start_cli(args + ["--seeds", str(seeds), "--out", str(out), *extra, "--distributed",
                               "--coordinator", f"127.0.0.1:{port}", "--num-processes", str(n),
                               "--process-id", str(i), "--heartbeat-timeout", "20"],
                       cache, kill=kill.get(i, ""), production=False) for i in range(n)]
@@ -92,10 +94,10 @@ def runs(tmp_path_factory):
     stdout, stderr = p.communicate(timeout=600)
     assert p.returncode == 0, stderr[-3000:]
     out["devices"] = _only_run(tmp / "devices")
-    # two processes of 2 seeds each, uninterrupted
-    res = _wait(_start_group(tmp / "two", cache, 4))
+    # two processes of 2 seeds each, uninterrupted, with the (non-interactive) progress lines
+    res = _wait(_start_group(tmp / "two", cache, 4, progress=True))
     assert [r[0] for r in res] == [0, 0], [r[2][-3000:] for r in res]
-    out["two"], out["two_stdout"] = _only_run(tmp / "two"), [r[1] for r in res]
+    out["two"], out["two_stdout"], out["two_stderr"] = _only_run(tmp / "two"), [r[1] for r in res], [r[2] for r in res]
     # one process dies right after the first checkpoint: the other must stop on its own (process
     # 1 = a worker; process 0 = the coordinator as well)
     out["kill"] = {}
@@ -157,6 +159,12 @@ def test_only_process_zero_writes_and_reports(runs, tmp_path):
     main, other = (s.strip().splitlines()[-1] for s in runs["two_stdout"])
     assert main.startswith("done: spread/pem_happo 4 seeds") and "final eval team return" in main
     assert other == f"done: process 1 of 2 | {two}"
+    # progress: process 0 reports every iteration once (from each chunk's gathered metrics), process 1 nothing
+    lines = [[l for l in err.splitlines() if l.startswith("spread/pem_happo x4: iteration")]
+             for err in runs["two_stderr"]]
+    assert [l.split(" | ")[0] for l in lines[0]] == [f"spread/pem_happo x4: iteration {i}/6 ({100 * i // 6}%)"
+                                                     for i in range(1, 7)], lines[0]
+    assert lines[1] == []
     # the checkpoints: written by both processes, each verifiable, the manifest says so
     assert ckpt.valid_iterations(two / "checkpoints") == [4, 6]
     ckpt.verify(two / "checkpoints", 6)
@@ -197,6 +205,19 @@ def test_runs_not_dividing_over_processes_is_one_line(tmp_path):
     assert not (tmp_path / "x").exists() or not any((tmp_path / "x").iterdir())
 
 
+def test_a_process_failing_on_its_own_stops_the_others(tmp_path):
+    """Process 0 cannot create the run directory (``--out`` is a file): it exits at once with its
+    own error, and process 1, waiting for the directory's name, stops with one line."""
+    (tmp_path / "file").write_text("not a directory")
+    procs = _start_group(tmp_path / "file", tmp_path / "cache", 4)
+    t0 = time.monotonic()
+    (rc0, _, err0), (rc1, _, err1) = _wait(procs, timeout=STOP_WITHIN_S + 60)
+    assert time.monotonic() - t0 < STOP_WITHIN_S
+    assert rc0 == 1 and "NotADirectoryError" in err0, (rc0, err0[-3000:])
+    assert rc1 == 4 and "process 1: another process of this distributed run stopped during start-up" in \
+        _last_error(err1), err1[-3000:]
+
+
 @pytest.mark.parametrize("argv,needle", [
     (["--coordinator", "127.0.0.1:1"], "--coordinator only applies to a distributed run; add --distributed"),
     (["--distributed", "--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"],
@@ -205,6 +226,8 @@ def test_runs_not_dividing_over_processes_is_one_line(tmp_path):
      "process id 2 is out of range for 2 processes"),
     (["--distributed", "--coordinator", "127.0.0.1:1", "--num-processes", "0", "--process-id", "0"],
      "number of processes 0 must be at least 1"),
+    (["--distributed", "--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "0",
+      "--heartbeat-timeout", "0"], "heartbeat timeout 0 s must be at least 1 s"),
 ])
 def test_bad_distributed_settings_are_one_line(argv, needle, capsys, tmp_path):
     assert cli_main(["train", "--out", str(tmp_path / "o"), *argv]) == 2
@@ -270,3 +293,19 @@ def test_process_killed_while_the_other_computes_stops_it_within_the_heartbeat(t
     run = _only_run(tmp_path / "r")
     assert ckpt.valid_iterations(run / "checkpoints") == [60]
     ckpt.verify(run / "checkpoints", 60)
+
+
+def test_only_lost_peers_become_peer_lost(monkeypatch):
+    """What the runtime says when the other side is gone becomes ``PeerLost`` (one line naming the
+    fix); a process's own failure (a full disk) passes through unchanged."""
+    from pemjax import distributed as dist
+    monkeypatch.setattr(dist, "processes", lambda: 2)
+    gloo = ValueError("UNKNOWN: Gloo AllGather failed: [external/gloo/gloo/transport/tcp/pair.cc:547] "
+                      "Connection closed by peer [127.0.0.1]:19348\nmore")
+    with pytest.raises(dist.PeerLost, match=r"stopped during chunk 3's metrics \(UNKNOWN: Gloo AllGather failed.*"
+                                            r"resume with `--resume /r` on all 2 processes"):
+        with dist.collective("chunk 3's metrics", "/r"):
+            raise gloo
+    with pytest.raises(OSError, match="No space left on device"):
+        with dist.collective("chunk 3's checkpoint", "/r"):
+            raise OSError(28, "No space left on device")
