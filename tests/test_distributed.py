@@ -68,6 +68,16 @@ def _params(run: Path):
     return flax.serialization.msgpack_restore((run / "params.msgpack").read_bytes())
 
 
+def _assert_stopped_after_coordinator_died(rc: int, err: str, needle: str) -> None:
+    """When process 0 (the coordinator) is gone, a survivor stops one of two ways, whichever comes
+    first: our one line (status 4, its collective failed) or JAX's coordination client, which sees
+    the coordinator's connection close and aborts the process with its own message (SIGABRT)."""
+    if rc == 4:
+        assert needle in _last_error(err), err[-3000:]
+    else:
+        assert rc == -signal.SIGABRT and "another task died" in err, (rc, err[-3000:])
+
+
 def _last_error(stderr: str) -> str:
     lines = [l for l in stderr.strip().splitlines() if l.startswith("pemjax: error:")]
     assert lines, stderr[-3000:]
@@ -174,8 +184,12 @@ def test_only_process_zero_writes_and_reports(runs, tmp_path):
 @pytest.mark.parametrize("victim", [0, 1])
 def test_killed_process_stops_the_other_with_one_line(runs, victim):
     k = runs["kill"][victim]
-    assert k["rc"] == (-signal.SIGKILL, 4), (k["rc"], k["err"][-3000:])
-    assert k["stop_s"] < STOP_WITHIN_S, k
+    assert k["rc"][0] == -signal.SIGKILL and k["stop_s"] < STOP_WITHIN_S, (k["rc"], k["stop_s"], k["err"][-3000:])
+    assert k["ckpts"] == [2]   # the checkpoint both wrote before the kill is intact (verified by the fixture)
+    if victim == 0:
+        _assert_stopped_after_coordinator_died(k["rc"][1], k["err"], "another process of this distributed run stopped")
+        return
+    assert k["rc"][1] == 4, (k["rc"], k["err"][-3000:])
     err = _last_error(k["err"])
     assert f"process {1 - victim}: another process of this distributed run stopped" in err, err
     assert "newest checkpoint" in err and "--resume" in err, err
@@ -214,8 +228,8 @@ def test_a_process_failing_on_its_own_stops_the_others(tmp_path):
     (rc0, _, err0), (rc1, _, err1) = _wait(procs, timeout=STOP_WITHIN_S + 60)
     assert time.monotonic() - t0 < STOP_WITHIN_S
     assert rc0 == 1 and "NotADirectoryError" in err0, (rc0, err0[-3000:])
-    assert rc1 == 4 and "process 1: another process of this distributed run stopped during start-up" in \
-        _last_error(err1), err1[-3000:]
+    _assert_stopped_after_coordinator_died(rc1, err1, "process 1: another process of this distributed run stopped "
+                                                      "during start-up")
 
 
 @pytest.mark.parametrize("argv,needle", [
