@@ -26,15 +26,19 @@ def run_sharding(cfg: Config):
     return None
 
 
-def _place(cfg: Config, values):
-    """Host ``values`` (equal on every process) on the run sharding, when there is one."""
-    sharding = run_sharding(cfg)
-    if sharding is None:
-        return values
+def put_on(values, sharding):
+    """Host or local ``values`` (equal on every process) placed on ``sharding``: ``device_put`` in
+    one process, each process's own slices of a global array in a distributed run."""
     if jax.process_count() > 1:
         from pemjax.distributed import to_global
-        return to_global(values, sharding)
+        return to_global(jax.device_get(values), sharding)
     return jax.device_put(values, sharding)
+
+
+def _place(cfg: Config, values):
+    """``values`` on the run sharding, when there is one."""
+    sharding = run_sharding(cfg)
+    return values if sharding is None else put_on(values, sharding)
 
 
 def seed_keys(cfg: Config):
@@ -47,11 +51,10 @@ def seed_keys(cfg: Config):
     if run_sharding(cfg) is None and jax.device_count() > 1:
         print(f"note: {jax.device_count()} devices but {cfg.num_runs} runs (seeds x sweep points) is not a "
               f"multiple; running on one device", file=sys.stderr)
-    return _place(cfg, np.asarray(keys) if jax.process_count() > 1 else keys)
+    return _place(cfg, keys)
 
 
 def run_ids(cfg: Config):
     """``arange(runs)`` on the run sharding (the chunk function's second argument)."""
-    return _place(cfg, np.arange(cfg.num_runs, dtype=np.int32) if jax.process_count() > 1
-                  else jax.numpy.arange(cfg.num_runs))
+    return _place(cfg, jax.numpy.arange(cfg.num_runs))
 

@@ -257,8 +257,8 @@ class CompiledChunks:
         self.engine = engine
         hp = engine.hparams()
         if sharding is not None and hp:
-            from pemjax.distributed import to_global
-            hp = to_global(jax.device_get(hp), sharding) if jax.process_count() > 1 else jax.device_put(hp, sharding)
+            from pemjax.devices import put_on
+            hp = put_on(hp, sharding)
         self.hp = hp
         # every input and output has the run axis first: with a sharding, pin all of them to it, so
         # that a chunk's output state is exactly the next chunk's expected input
