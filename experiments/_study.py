@@ -199,8 +199,9 @@ def run_cells(a: argparse.Namespace, json_path: Path, rows: list, run_cell: Call
     each cell not already in ``rows`` (kept by ``--resume``; ``key(row)`` gives a row's cell key) is
     trained with ``run_cell(cfg)``, its one-line ``summary(row)`` printed and the results written by
     ``save(rows, complete)`` after every cell (so a cut-short study keeps its finished cells).
-    Returns the rows of ``a.configs`` in its order. ``tag`` follows the env name in the progress
-    lines (e.g. " v2")."""
+    Returns the rows of ``a.configs`` in its order, then the kept rows of cells this invocation did
+    not name (a ``--resume`` with fewer envs/algos keeps the others in the table). ``tag`` follows
+    the env name in the progress lines (e.g. " v2")."""
     done = {key(r) for r in rows}
     for cell, cfg in a.configs.items():
         env, algo, rest = cell[0], cell[1], "".join(f" / {x}" for x in cell[2:])
@@ -214,4 +215,5 @@ def run_cells(a: argparse.Namespace, json_path: Path, rows: list, run_cell: Call
         print(f"   {summary(r)}", flush=True)
         save(rows, all(k in {key(x) for x in rows} for k in a.configs))
     order = list(a.configs)
-    return sorted((r for r in rows if key(r) in a.configs), key=lambda r: order.index(key(r)))
+    named = sorted((r for r in rows if key(r) in a.configs), key=lambda r: order.index(key(r)))
+    return named + [r for r in rows if key(r) not in a.configs]

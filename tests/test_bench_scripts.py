@@ -219,6 +219,10 @@ def test_mpe_table1_tiny_run_resume_and_pem_comparison(tmp_path, monkeypatch, ca
     monkeypatch.setattr(t1._study, "train_row", lambda *a, **k: pytest.fail("--resume retrained a finished cell"))
     assert t1.main(argv + ["--resume"]) == 0
     assert json.loads((tmp_path / "res" / "mpe_table1_v2.json").read_text())["runs"] == res["runs"]
+    # a --resume naming fewer algorithms keeps the other cells in the table (and its comparison)
+    assert t1.main([a if a != "happo,pem_happo" else "happo" for a in argv] + ["--resume"]) == 0
+    kept = json.loads((tmp_path / "res" / "mpe_table1_v2.json").read_text())
+    assert kept["runs"] == res["runs"] and len(kept["pem_comparisons"]) == 1
     with pytest.raises(SystemExit):
         t1.main([a if a != "32" else "64" for a in argv] + ["--resume"])
     assert "was made with --steps 32 --seeds 3 --mpe-version v2" in capsys.readouterr().err

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from jax.flatten_util import ravel_pytree
 
-from pemjax.algorithms.trpo import TrustRegionUpdate, conjugate_gradient, fisher_vector_product, trust_region_step
+from pemjax.algorithms.trpo import (TrustRegionUpdate, conjugate_gradient, fisher_vector_product, gauss_newton_fvp,
+                                   trust_region_step)
 from pemjax.config import ConfigError, load_config
 from pemjax.networks import Actor, Policy
 from conftest import heterogeneous_actor_set
@@ -53,6 +54,11 @@ def test_fisher_vector_product_is_the_hessian_of_the_mean_kl(continuous):
     fvp = jax.jit(lambda v: fisher_vector_product(mean_kl, flat0, damping=0.1)(v))
     np.testing.assert_allclose(np.asarray(fvp(v)), np.asarray(h @ v + 0.1 * v), rtol=1e-4, atol=1e-6)
     assert float(jax.jit(mean_kl)(flat0)) == pytest.approx(0.0, abs=1e-6)
+    # the Gauss-Newton form the update uses (network linearized once) is the same Hessian at x0
+    dist = lambda flat: policy.apply(unravel(flat), obs, im)
+    output_kl = lambda outputs: jnp.mean(policy.kl(out0, std0, *outputs, am))
+    gn = jax.jit(lambda v: gauss_newton_fvp(dist, output_kl, flat0, damping=0.1)(v))
+    np.testing.assert_allclose(np.asarray(gn(v)), np.asarray(h @ v + 0.1 * v), rtol=1e-4, atol=1e-6)
 
 
 def test_a_step_that_cannot_improve_is_rejected_and_leaves_the_parameters_bitwise():
@@ -69,6 +75,23 @@ def test_a_step_that_cannot_improve_is_rejected_and_leaves_the_parameters_bitwis
     x, met = trust_region_step(objective, lambda x: jnp.sum(jnp.square(x - x0)), x0, kl_threshold=1e-4, **STEP)
     assert float(met["trpo_accepted"]) == 1.0 and 0 < float(met["trpo_kl"]) < 1e-4
     assert float(objective(x)) > float(objective(x0))
+
+
+def test_the_line_search_takes_the_first_acceptable_fraction():
+    """A KL whose full step lands at 4x the threshold: fractions 0.8^k with 0.8^(2k) * 4 * delta <
+    delta, i.e. k >= 4, are inside; the first of them (0.8^4) is taken, with its own KL and gain."""
+    x0, g = jnp.zeros(2), jnp.array([1.0, 0.5])
+    objective = lambda x: jnp.dot(g, x)                        # linear: every fraction improves
+    quad = lambda x: 0.5 * jnp.sum(jnp.square(x - x0))        # F = I, so the full step has KL = delta
+    big = lambda x: 4.0 * quad(x)                              # ... but the KL tested is 4x that
+    x, met = trust_region_step(objective, big, x0, kl_threshold=1e-3, fvp=lambda v: v, **STEP)
+    frac = 0.8 ** 4
+    assert float(met["trpo_accepted"]) == 1.0 and float(met["trpo_fraction"]) == pytest.approx(frac, rel=1e-6)
+    full = np.sqrt(2e-3) * np.asarray(g) / np.linalg.norm(g)
+    np.testing.assert_allclose(np.asarray(x), frac * full, rtol=1e-5)
+    assert float(met["trpo_kl"]) == pytest.approx(4.0 * 0.5 * frac ** 2 * 2e-3, rel=1e-4)
+    assert float(met["trpo_kl"]) < 1e-3 < 4.0 * 0.5 * (0.8 ** 3) ** 2 * 2e-3   # the fraction before it was out
+    assert float(met["trpo_improvement"]) == pytest.approx(float(objective(x)), rel=1e-5)
 
 
 def _update_inputs(continuous, algo="pem_hatrpo", b=64):

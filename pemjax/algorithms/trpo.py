@@ -17,8 +17,9 @@ the same as HAPPO's (``pem.mode`` off: ``entropy_coef * H``, which HARL's HATRPO
    improvement / (fraction x expected improvement) exceeds ``accept_ratio`` is taken; if none is,
    the parameters stay exactly the old ones.
 
-The line search evaluates its candidates side by side (one vmapped forward pass per fraction)
-instead of one after another; the first acceptable one is the same. Discrete actions use the exact
+The Fisher-vector product is the Gauss-Newton form ``J^T K J`` of the KL's Hessian (exact at the
+old parameters, where the KL's gradient in the distribution's outputs vanishes) with the actor
+linearized once per step; the line search stops at the first acceptable fraction. Discrete actions use the exact
 categorical KL (HARL uses ``sum_a [r_a - 1 - log r_a]`` of the log-probability ratios there).
 Everything runs inside the jitted iteration; there is no optimizer (``opt_state`` is ``()``).
 """
@@ -64,35 +65,67 @@ def fisher_vector_product(mean_kl: Callable[[Array], Array], x0: Array, damping:
     return lambda v: jax.jvp(grad_kl, (x0,), (v,))[1] + damping * v
 
 
+def gauss_newton_fvp(outputs: Callable[[Array], Any], output_kl: Callable[[Any], Array], x0: Array,
+                     damping: float) -> Callable[[Array], Array]:
+    """The same ``v -> H v + damping * v`` as :func:`fisher_vector_product` for a KL that depends on
+    the parameters only through the distribution's outputs, ``mean_kl(x) = output_kl(outputs(x))``
+    with ``output_kl`` minimal (zero gradient) at ``outputs(x0)``: there the Hessian is exactly
+    ``J^T K J`` (``J`` the Jacobian of ``outputs`` at ``x0``, ``K`` the Hessian of ``output_kl``;
+    the term with the outputs' second derivatives is multiplied by the vanishing gradient). The
+    network is linearized once, so each product costs one linear forward and one linear backward
+    pass instead of differentiating a backward pass again."""
+    phi0, jvp = jax.linearize(outputs, x0)
+    vjp = jax.linear_transpose(jvp, x0)
+    grad_kl = jax.grad(output_kl)
+
+    def fvp(v):
+        k_jv = jax.jvp(grad_kl, (phi0,), (jvp(v),))[1]
+        return vjp(k_jv)[0] + damping * v
+    return fvp
+
+
 def trust_region_step(objective: Callable[[Array], Array], mean_kl: Callable[[Array], Array], x0: Array, *,
                       kl_threshold: float, damping: float, cg_iters: int, cg_residual_tol: float, ls_step: int,
-                      backtrack_coeff: float, accept_ratio: float) -> Tuple[Array, Dict[str, Array]]:
+                      backtrack_coeff: float, accept_ratio: float,
+                      fvp: Callable[[Array], Array] | None = None) -> Tuple[Array, Dict[str, Array]]:
     """One trust-region step that maximises ``objective`` from ``x0`` (flat parameters), the
-    trust region being ``mean_kl(x) < kl_threshold`` (``mean_kl(x0) = 0``). Returns the new flat
-    parameters (``x0`` itself, bitwise, when the line search accepts no fraction) and metrics."""
+    trust region being ``mean_kl(x) < kl_threshold`` (``mean_kl(x0) = 0``). ``fvp`` is the damped
+    Fisher-vector product (default: :func:`fisher_vector_product` of ``mean_kl``). Returns the new
+    flat parameters (``x0`` itself, bitwise, when the line search accepts no fraction) and metrics.
+    The line search evaluates the fractions one after another and stops at the first acceptable one
+    (usually the first), as HARL's does."""
     l0, g = jax.value_and_grad(objective)(x0)
-    fvp = fisher_vector_product(mean_kl, x0, damping)
+    if fvp is None:
+        fvp = fisher_vector_product(mean_kl, x0, damping)
     s = conjugate_gradient(fvp, g, cg_iters, cg_residual_tol)
     shs = 0.5 * jnp.dot(s, fvp(s))
     full = jnp.sqrt(kl_threshold / shs) * s          # = s * sqrt(2 delta / s.F s)
     expected = jnp.dot(g, full)
     fractions = backtrack_coeff ** jnp.arange(ls_step, dtype=x0.dtype)
 
-    def candidate(f):
-        x = x0 + f * full
-        return objective(x) - l0, mean_kl(x)
+    def acceptable(k):
+        x = x0 + fractions[k] * full
+        improve, kl = objective(x) - l0, mean_kl(x)
+        ok = (kl < kl_threshold) & (improve / (fractions[k] * expected) > accept_ratio) & (improve > 0)
+        return ok & jnp.isfinite(improve) & jnp.isfinite(kl), improve, kl
 
-    improve, kl = jax.vmap(candidate)(fractions)
-    ok = (kl < kl_threshold) & (improve / (fractions * expected) > accept_ratio) & (improve > 0)
-    ok = ok & jnp.isfinite(improve) & jnp.isfinite(kl)
-    first = jnp.argmax(ok)
-    accepted = jnp.any(ok)
+    def cond(c):
+        return (c[0] < ls_step) & ~c[1]
+
+    def body(c):
+        k = c[0]
+        ok, improve, kl = acceptable(k)
+        return jnp.where(ok, k, k + 1), ok, improve, kl
+
+    zero = jnp.zeros((), x0.dtype)
+    k, accepted, improve, kl = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), jnp.array(False), zero, zero))
+    first = jnp.minimum(k, ls_step - 1)
     x = jnp.where(accepted, x0 + fractions[first] * full, x0)
     metrics = {"actor_objective": l0, "actor_grad_norm": jnp.linalg.norm(g),
                "trpo_accepted": accepted.astype(jnp.float32),
                "trpo_fraction": jnp.where(accepted, fractions[first], 0.0),
-               "trpo_kl": jnp.where(accepted, kl[first], 0.0),
-               "trpo_improvement": jnp.where(accepted, improve[first], 0.0),
+               "trpo_kl": jnp.where(accepted, kl, 0.0),
+               "trpo_improvement": jnp.where(accepted, improve, 0.0),
                "trpo_expected_improvement": expected}
     return x, metrics
 
@@ -157,13 +190,15 @@ class TrustRegionUpdate:
                                          coef=self.pem_coef)
                 return jnp.mean(factor * ratio * adv) + term
 
-            def mean_kl(flat):
-                return jnp.mean(policy.kl(out0, std0, *dist(flat), am))
+            def output_kl(outputs):
+                return jnp.mean(policy.kl(out0, std0, *outputs, am))
 
+            mean_kl = lambda flat: output_kl(dist(flat))
             flat, met = trust_region_step(objective, mean_kl, flat0, kl_threshold=self.kl_threshold,
                                           damping=self.cg_damping, cg_iters=self.cg_iters,
                                           cg_residual_tol=self.cg_residual_tol, ls_step=self.ls_step,
-                                          backtrack_coeff=self.backtrack_coeff, accept_ratio=self.accept_ratio)
+                                          backtrack_coeff=self.backtrack_coeff, accept_ratio=self.accept_ratio,
+                                          fvp=gauss_newton_fvp(dist, output_kl, flat0, self.cg_damping))
             h0 = entropy(flat0)
             term0, s_i = P.entropy_term(s_i, h0, mode=self.pem_mode, beta=self.pem_beta, c_entropy=self.entropy_coef,
                                         roles=self.pem_roles, coef=self.pem_coef)
