@@ -10,7 +10,7 @@ that iteration, so this is the iteration-level signal, not the step-to-step one 
 on), its variance, and its periodogram (mean removed, |rfft|^2 / length), averaged over agents;
 then, over seeds, the mean ± 95% CI of the variance, the share of the increments' power above a
 quarter cycle per iteration (the fast half of the band), and the probability (bootstrap CI) that
-the point's variance is *lower* than plain HAPPO's. Compare with the filter responses of
+the point's variance is *lower* than plain HAPPO's on the same env. Compare with the filter responses of
 docs/PEM.md: only the gradient reading filters anything, and it amplifies fast components.
 
     python experiments/entropy_noise.py [--ablation experiments/results/pem_ablation.json]
@@ -80,7 +80,8 @@ def analyse(run_dirs: List[Path], skip: int) -> List[Dict[str, Any]]:
         for p, point in enumerate(config_from_dict(cfg).sweep_points()):
             stats = [increments_stats(series[(p, s)], skip) for s in range(cfg["seeds"]) if (p, s) in series]
             mode, beta, label = label_of(cfg, point)
-            groups.append({"run_dir": str(run_dir), "algo": cfg["algo"], "mode": mode, "beta": beta, "label": label,
+            groups.append({"run_dir": str(run_dir), "env": cfg["env"], "algo": cfg["algo"], "mode": mode, "beta": beta,
+                           "label": f"{cfg['env']}: {label}",
                            "entropy_coef": point.get("entropy_coef", cfg["entropy_coef"]),
                            "var": [st["var"] for st in stats], "fast_share": [st["fast_share"] for st in stats],
                            "freq": stats[0]["freq"].tolist(),
@@ -89,12 +90,16 @@ def analyse(run_dirs: List[Path], skip: int) -> List[Dict[str, Any]]:
 
 
 def summarise(groups: List[Dict[str, Any]]) -> List[Dict[str, Any]]:
-    base = next((g for g in groups if g["mode"] == "off" and abs(g["entropy_coef"] - 0.01) < 1e-9), None)
+    bases = {}   # per env: the first plain-HAPPO run (entropy bonus 0.01) is the reference
+    for g in groups:
+        if g["mode"] == "off" and abs(g["entropy_coef"] - 0.01) < 1e-9:
+            bases.setdefault(g["env"], g)
     rows = []
     for g in groups:
+        base = bases.get(g["env"])
         var_m, var_ci = mean_ci95(g["var"])
         fs_m, fs_ci = mean_ci95(g["fast_share"])
-        row = {"label": g["label"], "mode": g["mode"], "beta": g["beta"], "seeds": len(g["var"]),
+        row = {"label": g["label"], "env": g["env"], "mode": g["mode"], "beta": g["beta"], "seeds": len(g["var"]),
                "var_mean": float(var_m), "var_ci95": float(var_ci), "fast_share_mean": float(fs_m),
                "fast_share_ci95": float(fs_ci)}
         if base is not None and g is not base:

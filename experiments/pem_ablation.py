@@ -2,7 +2,8 @@
 matched-bonus control, 8 seeds per point, one compile per mode (the points are a sweep).
 
 Modes (HAPPO's update throughout): ``off`` = plain HAPPO, whose entropy bonus is swept over the
-default 0.01 and over each PEM reading's *effective entropy gain* at beta = 0.9 (docs/PEM.md):
+default 0.01 and over the *effective entropy gain* at beta = 0.9 (docs/PEM.md) of each PEM reading
+in ``--modes`` (of all three when ``--modes off`` alone):
 ``scalar/paper`` pushes the entropy with an alternating sign whose mean is (1 - beta) / 2 = 0.05,
 ``scalar/pnm`` with the constant (1 + beta)(1 - beta^2) / N(beta) = 0.1717, ``gradient`` passes slow
 entropy-gradient components with gain 1 / N(beta) = 0.4757 (N(b) = sqrt((1+b)^2 + b^2)); so a
@@ -61,11 +62,18 @@ def effective_gain(mode: str, beta: float) -> float:
     raise ValueError(mode)
 
 
-def mode_config(mode: str, env: str, steps: int, seeds: int, betas: Sequence[float], version: str):
+def control_coefs(modes: Sequence[str]) -> List[float]:
+    """The ``off`` mode's entropy bonuses: HAPPO's 0.01 and the matched gain (beta = 0.9) of each PEM
+    reading in ``modes`` (of every reading when ``modes`` names none)."""
+    pem_modes = [m for m in MODES[1:] if m in modes] or list(MODES[1:])
+    return [0.01] + [round(effective_gain(m, BETA_REF), 4) for m in pem_modes]
+
+
+def mode_config(mode: str, env: str, steps: int, seeds: int, betas: Sequence[float], version: str,
+                modes: Sequence[str] = MODES):
     base = {"total_steps": steps, "seeds": seeds, "env_kwargs": {"continuous": True, "version": version}}
     if mode == "off":
-        coefs = [0.01] + [round(effective_gain(m, BETA_REF), 4) for m in MODES[1:]]
-        return load_config(env, "happo", {**base, "sweep": {"entropy_coef": coefs}})
+        return load_config(env, "happo", {**base, "sweep": {"entropy_coef": control_coefs(modes)}})
     pem = {"mode": "gradient"} if mode == "gradient" else {"mode": "scalar", "roles": mode}
     return load_config(env, "pem_happo", {**base, "pem": pem, "sweep": {"pem.beta": list(betas)}})
 
@@ -92,7 +100,7 @@ def parse_args(argv=None):
     if not a.betas:
         fail("--betas is empty; give momentum values in [0, 1), e.g. 0,0.5,0.9")
     try:
-        a.configs = {m: mode_config(m, "spread", a.steps, a.seeds, a.betas, a.mpe_version) for m in a.modes}
+        a.configs = {m: mode_config(m, "spread", a.steps, a.seeds, a.betas, a.mpe_version, a.modes) for m in a.modes}
     except ConfigError as e:
         fail(str(e))
     return a
@@ -180,6 +188,11 @@ def main(argv=None) -> int:
     previous = _study.previous_rows(json_path, a, fail, keys=keys) if a.resume else []
     runs = {r["mode"]: r for r in previous}
     for mode, cfg in a.configs.items():
+        if mode == "off" and mode in runs and sorted(p["entropy_coef"] for p in runs[mode]["points"]) != \
+                sorted(cfg.sweep["entropy_coef"]):
+            print(f"== off: the kept run swept entropy_coef {[p['entropy_coef'] for p in runs[mode]['points']]}, "
+                  f"these modes need {list(cfg.sweep['entropy_coef'])}: trained again", flush=True)
+            del runs[mode]
         if mode in runs:
             print(f"== {mode}: kept from {json_path}", flush=True)
             continue

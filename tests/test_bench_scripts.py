@@ -241,7 +241,8 @@ def test_pem_ablation_and_entropy_noise_tiny_runs(tmp_path, monkeypatch, capsys)
                     "--runs", str(tmp_path / "runs"), "--no-progress"]) == 0
     res = json.loads((res_dir / "pem_ablation.json").read_text())
     off = [p for p in res["points"] if p["mode"] == "off"]
-    assert [p["entropy_coef"] for p in off] == [0.01, 0.05, 0.1717, 0.4757]   # plain and the matched gains
+    assert [p["entropy_coef"] for p in off] == [0.01, 0.1717]       # plain and pnm's matched gain
+    assert ab.control_coefs(["off"]) == [0.01, 0.05, 0.1717, 0.4757]    # off alone: every reading's gain
     pnm = [p for p in res["points"] if p["mode"] == "pnm"]
     assert [p["beta"] for p in pnm] == [0.0, 0.9] and all(len(p["finals"]) == 2 for p in pnm)
     (c0, c9) = res["comparisons"]
@@ -252,8 +253,16 @@ def test_pem_ablation_and_entropy_noise_tiny_runs(tmp_path, monkeypatch, capsys)
     en = _load("experiments/entropy_noise.py")
     assert en.main(["--ablation", str(res_dir / "pem_ablation.json"), "--skip", "0", "--out", str(res_dir)]) == 0
     rows = json.loads((res_dir / "entropy_noise.json").read_text())["rows"]
-    assert len(rows) == 4 + 2 and all(r["var_mean"] > 0 for r in rows)
+    assert len(rows) == 2 + 2 and all(r["var_mean"] > 0 for r in rows)
     assert "p_lower_var_than_happo" in rows[-1] and (res_dir / "entropy_noise.png").stat().st_size > 0
+    # --resume with another PEM reading: the kept off mode lacks its control, so off is trained again
+    trained, train_row = [], ab._study.train_row
+    monkeypatch.setattr(ab._study, "train_row", lambda cfg, *a, **k: trained.append(cfg.algo) or train_row(cfg, *a, **k))
+    assert ab.main(["--steps", "96", "--seeds", "2", "--modes", "off,pnm,paper", "--betas", "0,0.9", "--out",
+                    str(res_dir), "--runs", str(tmp_path / "runs"), "--no-progress", "--resume"]) == 0
+    res = json.loads((res_dir / "pem_ablation.json").read_text())
+    assert [p["entropy_coef"] for p in res["points"] if p["mode"] == "off"] == [0.01, 0.05, 0.1717]
+    assert "trained again" in capsys.readouterr().out and trained == ["happo", "pem_happo"]   # off, paper; pnm kept
 
 
 def test_entropy_increment_statistics_of_known_signals():
