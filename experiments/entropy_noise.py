@@ -8,9 +8,12 @@ every run (a seed, or a seed of a sweep point), every agent: ``dH[t] = H[t+1] - 
 logged iterations (``entropy_per_agent``: the agent's entropy averaged over its gradient steps of
 that iteration, so this is the iteration-level signal, not the step-to-step one PEM's filter acts
 on), its variance, and its periodogram (mean removed, |rfft|^2 / length), averaged over agents;
-then, over seeds, the mean ± 95% CI of the variance, the share of the increments' power above a
+then, over seeds, the mean ± 95% CI of the variance, of the variance in the fast band (above a
+quarter cycle per iteration, from the periodogram by Parseval), the share of the increments' power above a
 quarter cycle per iteration (the fast half of the band), and the probability (bootstrap CI) that
-the point's variance is *lower* than plain HAPPO's on the same env. Compare with the filter responses of
+the point's variance (and fast-band variance) is *lower* than plain HAPPO's on the same env and
+than its matched-bonus control's (HAPPO with ``entropy_coef`` = the reading's effective gain at
+beta = 0.9, when such a run is among the inputs). Compare with the filter responses of
 docs/PEM.md: only the gradient reading filters anything, and it amplifies fast components.
 
     python experiments/entropy_noise.py [--ablation experiments/results/pem_ablation.json]
@@ -59,8 +62,14 @@ def increments_stats(h: np.ndarray, skip: int) -> Dict[str, Any]:
     freq = np.fft.rfftfreq(dh.shape[0])                     # cycles per iteration, 0..0.5
     total = power[1:].sum(axis=0)
     fast = power[freq > 0.25].sum(axis=0)
+    # Parseval for the one-sided spectrum: var = sum_k w_k P_k / T, w = 2 except DC and Nyquist
+    w = np.full(freq.shape, 2.0)
+    w[0] = 1.0
+    if dh.shape[0] % 2 == 0:
+        w[-1] = 1.0
+    fast_var = (w[:, None] * power)[freq > 0.25].sum(axis=0) / dh.shape[0]
     return {"var": float(dh.var(axis=0).mean()), "fast_share": float(np.mean(fast / np.maximum(total, 1e-30))),
-            "freq": freq, "power": power.mean(axis=1)}
+            "fast_var": float(fast_var.mean()), "freq": freq, "power": power.mean(axis=1)}
 
 
 def label_of(cfg: Dict[str, Any], point: Dict[str, float]) -> Tuple[str, Optional[float], str]:
@@ -84,6 +93,7 @@ def analyse(run_dirs: List[Path], skip: int) -> List[Dict[str, Any]]:
                            "label": f"{cfg['env']}: {label}",
                            "entropy_coef": point.get("entropy_coef", cfg["entropy_coef"]),
                            "var": [st["var"] for st in stats], "fast_share": [st["fast_share"] for st in stats],
+                           "fast_var": [st["fast_var"] for st in stats],
                            "freq": stats[0]["freq"].tolist(),
                            "power": np.mean([st["power"] for st in stats], axis=0).tolist()})
     return groups
@@ -94,30 +104,54 @@ def summarise(groups: List[Dict[str, Any]]) -> List[Dict[str, Any]]:
     for g in groups:
         if g["mode"] == "off" and abs(g["entropy_coef"] - 0.01) < 1e-9:
             bases.setdefault(g["env"], g)
+    from pem_ablation import BETA_REF, effective_gain
+
     rows = []
     for g in groups:
         base = bases.get(g["env"])
         var_m, var_ci = mean_ci95(g["var"])
         fs_m, fs_ci = mean_ci95(g["fast_share"])
+        fv_m, fv_ci = mean_ci95(g["fast_var"])
         row = {"label": g["label"], "env": g["env"], "mode": g["mode"], "beta": g["beta"], "seeds": len(g["var"]),
                "var_mean": float(var_m), "var_ci95": float(var_ci), "fast_share_mean": float(fs_m),
-               "fast_share_ci95": float(fs_ci)}
+               "fast_share_ci95": float(fs_ci), "fast_var_mean": float(fv_m), "fast_var_ci95": float(fv_ci)}
+
+        def lower(key, other):   # P(this point's value < other's) = P(-x > -y), with its CI
+            p, (lo, hi) = probability_of_improvement_ci(-np.asarray(g[key]), -np.asarray(other[key]))
+            return p, [lo, hi]
+
         if base is not None and g is not base:
-            # P(this point's variance < HAPPO's) = P(-var > -var_happo)
-            p, (lo, hi) = probability_of_improvement_ci(-np.asarray(g["var"]), -np.asarray(base["var"]))
-            row.update(p_lower_var_than_happo=p, p_lower_var_than_happo_ci95=[lo, hi])
+            row["p_lower_var_than_happo"], row["p_lower_var_than_happo_ci95"] = lower("var", base)
+            row["p_lower_fast_var_than_happo"], row["p_lower_fast_var_than_happo_ci95"] = lower("fast_var", base)
+        if g["mode"] != "off":   # the matched-bonus control: HAPPO with this reading's gain at beta = 0.9
+            gain = round(effective_gain(g["mode"], BETA_REF), 4)
+            control = next((c for c in groups if c["env"] == g["env"] and c["mode"] == "off"
+                            and abs(c["entropy_coef"] - gain) < 1e-6), None)
+            if control is not None:
+                row["control_entropy_coef"] = gain
+                row["p_lower_var_than_control"], row["p_lower_var_than_control_ci95"] = lower("var", control)
+                row["p_lower_fast_var_than_control"], row["p_lower_fast_var_than_control_ci95"] = \
+                    lower("fast_var", control)
         rows.append(row)
     return rows
 
 
 def table(rows) -> str:
-    lines = ["| run | seeds | var(dH) (mean ± 95% CI) | fast-band power share | P(var lower than HAPPO's) [CI] |",
-             "|---|---:|---|---|---|"]
+    lines = ["| run | seeds | var(dH) (mean ± 95% CI) | fast-band var(dH) (f > 1/4) | fast-band share | "
+             "P(var lower than HAPPO's) [CI] | P(fast var lower than HAPPO's) [CI] | "
+             "P(var / fast var lower than the matched control's) [CI] |",
+             "|---|---:|---|---|---|---|---|---|"]
+
+    def p(r, key):
+        return (f"{r[key]:.2f} [{r[key + '_ci95'][0]:.2f}, {r[key + '_ci95'][1]:.2f}]" if key in r else "—")
+
     for r in rows:
-        p = (f"{r['p_lower_var_than_happo']:.2f} [{r['p_lower_var_than_happo_ci95'][0]:.2f}, "
-             f"{r['p_lower_var_than_happo_ci95'][1]:.2f}]" if "p_lower_var_than_happo" in r else "—")
+        ctl = (f"{p(r, 'p_lower_var_than_control')} / {p(r, 'p_lower_fast_var_than_control')} "
+               f"(entropy_coef {r['control_entropy_coef']:g})" if "control_entropy_coef" in r else "—")
         lines.append(f"| {r['label']} | {r['seeds']} | {r['var_mean']:.3g} ± {r['var_ci95']:.2g} | "
-                     f"{r['fast_share_mean']:.3f} ± {r['fast_share_ci95']:.3f} | {p} |")
+                     f"{r['fast_var_mean']:.3g} ± {r['fast_var_ci95']:.2g} | "
+                     f"{r['fast_share_mean']:.3f} ± {r['fast_share_ci95']:.3f} | {p(r, 'p_lower_var_than_happo')} | "
+                     f"{p(r, 'p_lower_fast_var_than_happo')} | {ctl} |")
     return "\n".join(lines)
 
 

@@ -255,6 +255,9 @@ def test_pem_ablation_and_entropy_noise_tiny_runs(tmp_path, monkeypatch, capsys)
     rows = json.loads((res_dir / "entropy_noise.json").read_text())["rows"]
     assert len(rows) == 2 + 2 and all(r["var_mean"] > 0 for r in rows)
     assert "p_lower_var_than_happo" in rows[-1] and (res_dir / "entropy_noise.png").stat().st_size > 0
+    # pnm's points find their matched control (the off point with pnm's gain) among the groups
+    assert all(r["control_entropy_coef"] == 0.1717 and 0 <= r["p_lower_fast_var_than_control"] <= 1
+               for r in rows if r["mode"] == "pnm")
     # --resume with another PEM reading: the kept off mode lacks its control, so off is trained again
     trained, train_row = [], ab._study.train_row
     monkeypatch.setattr(ab._study, "train_row", lambda cfg, *a, **k: trained.append(cfg.algo) or train_row(cfg, *a, **k))
@@ -272,6 +275,12 @@ def test_entropy_increment_statistics_of_known_signals():
     assert slow["var"] == pytest.approx(0.0, abs=1e-20)
     alt = en.increments_stats(((-1.0) ** t)[:, None], 0)                  # H alternates: dH = +-2 at Nyquist
     assert alt["var"] == pytest.approx(4.0) and alt["fast_share"] == pytest.approx(1.0)
+    assert alt["fast_var"] == pytest.approx(4.0)                          # all of it in the fast band
+    # a slow and a fast sinusoid in the increments: Parseval splits the variance between the bands
+    t = np.arange(400.0)
+    dh = np.sin(2 * np.pi * 0.05 * t) + 0.5 * np.sin(2 * np.pi * 0.4 * t)
+    mix = en.increments_stats(np.concatenate([[0.0], np.cumsum(dh)])[:, None], 0)
+    assert mix["var"] == pytest.approx(0.5 + 0.125, rel=1e-6) and mix["fast_var"] == pytest.approx(0.125, rel=1e-6)
 
 
 def test_learning_check_on_v2_trains_v2_against_the_papers_figures():
