@@ -13,7 +13,7 @@ quarter cycle per iteration, from the periodogram by Parseval), the share of the
 quarter cycle per iteration (the fast half of the band), and the probability (bootstrap CI) that
 the point's variance (and fast-band variance) is *lower* than plain HAPPO's on the same env and
 than its matched-bonus control's (HAPPO with ``entropy_coef`` = the reading's effective gain at
-beta = 0.9, when such a run is among the inputs). Compare with the filter responses of
+the point's beta, when such a run is among the inputs). Compare with the filter responses of
 docs/PEM.md: only the gradient reading filters anything, and it amplifies fast components.
 
     python experiments/entropy_noise.py [--ablation experiments/results/pem_ablation.json]
@@ -104,7 +104,7 @@ def summarise(groups: List[Dict[str, Any]]) -> List[Dict[str, Any]]:
     for g in groups:
         if g["mode"] == "off" and abs(g["entropy_coef"] - 0.01) < 1e-9:
             bases.setdefault(g["env"], g)
-    from pem_ablation import BETA_REF, effective_gain
+    from pem_ablation import matched_gain
 
     rows = []
     for g in groups:
@@ -123,8 +123,8 @@ def summarise(groups: List[Dict[str, Any]]) -> List[Dict[str, Any]]:
         if base is not None and g is not base:
             row["p_lower_var_than_happo"], row["p_lower_var_than_happo_ci95"] = lower("var", base)
             row["p_lower_fast_var_than_happo"], row["p_lower_fast_var_than_happo_ci95"] = lower("fast_var", base)
-        if g["mode"] != "off":   # the matched-bonus control: HAPPO with this reading's gain at beta = 0.9
-            gain = round(effective_gain(g["mode"], BETA_REF), 4)
+        if g["mode"] != "off":   # the matched-bonus control: HAPPO with this reading's gain at its beta
+            gain = matched_gain(g["mode"], g["beta"])
             control = next((c for c in groups if c["env"] == g["env"] and c["mode"] == "off"
                             and abs(c["entropy_coef"] - gain) < 1e-6), None)
             if control is not None:
@@ -160,10 +160,13 @@ def plot(groups, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from pem_ablation import BETA_REF, matched_gain
+
+    shown = [g for g in groups if g["mode"] != "off" and g["beta"] == BETA_REF]     # the paper's beta
+    keep_coefs = [0.01] + [matched_gain(g["mode"], BETA_REF) for g in shown]        # HAPPO and their controls
+    shown += [g for g in groups if g["mode"] == "off" and any(abs(g["entropy_coef"] - c) < 1e-6 for c in keep_coefs)]
     fig, ax = plt.subplots(figsize=(6.5, 4), dpi=110)
-    for g in groups:
-        if g["mode"] != "off" and g["beta"] != 0.9:
-            continue   # the paper's beta, and the HAPPO runs
+    for g in sorted(shown, key=groups.index):
         f, pw = np.asarray(g["freq"])[1:], np.asarray(g["power"])[1:]
         ax.semilogy(f, pw, lw=1.2, ls="--" if g["mode"] == "off" else "-", label=g["label"])
     ax.set_xlabel("frequency (cycles per iteration)")

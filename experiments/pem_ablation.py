@@ -1,18 +1,19 @@
 """PEM ablation on spread: every PEM reading x momentum beta, against plain HAPPO and against the
-matched-bonus control, 8 seeds per point, one compile per mode (the points are a sweep).
+matched-bonus control of every point, 8 seeds per point, one compile per mode (the points are a sweep).
 
 Modes (HAPPO's update throughout): ``off`` = plain HAPPO, whose entropy bonus is swept over the
-default 0.01 and over the *effective entropy gain* at beta = 0.9 (docs/PEM.md) of each PEM reading
-in ``--modes`` (of all three when ``--modes off`` alone):
-``scalar/paper`` pushes the entropy with an alternating sign whose mean is (1 - beta) / 2 = 0.05,
-``scalar/pnm`` with the constant (1 + beta)(1 - beta^2) / N(beta) = 0.1717, ``gradient`` passes slow
-entropy-gradient components with gain 1 / N(beta) = 0.4757 (N(b) = sqrt((1+b)^2 + b^2)); so a
-PEM effect can be told from "a bigger bonus". The three PEM readings each sweep ``--betas``.
+default 0.01 and over the *effective entropy gain* (docs/PEM.md) of every PEM reading in ``--modes``
+(of all three when ``--modes off`` alone) at every beta of ``--betas``:
+``scalar/paper`` pushes the entropy with an alternating sign whose mean is (1 - beta) / 2 (0.05 at
+beta 0.9), ``scalar/pnm`` with the constant (1 + beta)(1 - beta^2) / N(beta) (0.1717), ``gradient``
+passes slow entropy-gradient components with gain 1 / N(beta) (0.4757), N(b) = sqrt((1+b)^2 + b^2);
+gains that coincide are trained once. So a PEM effect can be told from "a bigger bonus" at every
+point. The three PEM readings each sweep ``--betas``.
 
 For every point: the final deterministic evaluation (mean ± 95% CI, IQM with bootstrap CI), and
 the probability (with bootstrap CI) that it beats plain HAPPO (entropy bonus 0.01) and its own
-matched control (the ``off`` point with its gain at beta = 0.9; for other betas the 0.9 control is
-still shown, marked). JSON and a figure (final return vs beta per mode, controls as lines).
+matched control (the ``off`` point with the reading's gain at that beta). JSON and a figure (final
+return vs beta per mode, each mode's matched controls beside it, plain HAPPO as a line).
 
     python experiments/pem_ablation.py [--steps 1e6] [--seeds 8] [--betas 0,0.5,0.9,0.99]
         [--mpe-version v2|v3] [--modes off,paper,pnm,gradient] [--resume]
@@ -62,18 +63,29 @@ def effective_gain(mode: str, beta: float) -> float:
     raise ValueError(mode)
 
 
-def control_coefs(modes: Sequence[str]) -> List[float]:
-    """The ``off`` mode's entropy bonuses: HAPPO's 0.01 and the matched gain (beta = 0.9) of each PEM
-    reading in ``modes`` (of every reading when ``modes`` names none)."""
+def matched_gain(mode: str, beta: float) -> float:
+    """The ``off`` mode's entropy_coef that matches PEM reading ``mode`` at ``beta`` (4 decimals)."""
+    return round(effective_gain(mode, beta), 4)
+
+
+def control_coefs(modes: Sequence[str], betas: Sequence[float] = (BETA_REF,)) -> List[float]:
+    """The ``off`` mode's entropy bonuses: HAPPO's 0.01, then the matched gain of each PEM reading in
+    ``modes`` (of every reading when ``modes`` names none) at each of ``betas``, each value once."""
     pem_modes = [m for m in MODES[1:] if m in modes] or list(MODES[1:])
-    return [0.01] + [round(effective_gain(m, BETA_REF), 4) for m in pem_modes]
+    out = [0.01]
+    for m in pem_modes:
+        for b in betas:
+            g = matched_gain(m, b)
+            if g not in out:
+                out.append(g)
+    return out
 
 
 def mode_config(mode: str, env: str, steps: int, seeds: int, betas: Sequence[float], version: str,
                 modes: Sequence[str] = MODES):
     base = {"total_steps": steps, "seeds": seeds, "env_kwargs": {"continuous": True, "version": version}}
     if mode == "off":
-        return load_config(env, "happo", {**base, "sweep": {"entropy_coef": control_coefs(modes)}})
+        return load_config(env, "happo", {**base, "sweep": {"entropy_coef": control_coefs(modes, betas)}})
     pem = {"mode": "gradient"} if mode == "gradient" else {"mode": "scalar", "roles": mode}
     return load_config(env, "pem_happo", {**base, "pem": pem, "sweep": {"pem.beta": list(betas)}})
 
@@ -130,10 +142,10 @@ def comparisons(points: List[Dict[str, Any]]) -> List[Dict[str, Any]]:
         row = {"mode": p["mode"], "beta": p["beta"]}
         if plain is not None:
             row["p_vs_happo"], row["p_vs_happo_ci95"] = probability_of_improvement_ci(x, plain)
-        control = off.get(round(effective_gain(p["mode"], BETA_REF), 4))
+        gain = matched_gain(p["mode"], p["beta"])
+        control = off.get(gain)
         if control is not None:
-            row["control_entropy_coef"] = round(effective_gain(p["mode"], BETA_REF), 4)
-            row["control_matches_beta"] = p["beta"] == BETA_REF
+            row["control_entropy_coef"] = gain
             row["p_vs_control"], row["p_vs_control_ci95"] = probability_of_improvement_ci(x, control)
         out.append(row)
     return out
@@ -148,8 +160,7 @@ def table(points, comps) -> str:
         vs = (f"{c['p_vs_happo']:.2f} [{c['p_vs_happo_ci95'][0]:.2f}, {c['p_vs_happo_ci95'][1]:.2f}]"
               if "p_vs_happo" in c else "—")
         ctl = (f"{c['p_vs_control']:.2f} [{c['p_vs_control_ci95'][0]:.2f}, {c['p_vs_control_ci95'][1]:.2f}]"
-               + ("" if c["control_matches_beta"] else f" (control for beta={BETA_REF})")
-               if "p_vs_control" in c else "—")
+               f" (entropy_coef {c['control_entropy_coef']:g})" if "p_vs_control" in c else "—")
         knob = f"entropy_coef={p['entropy_coef']:g}" if p["mode"] == "off" else f"beta={p['beta']:g}"
         lines.append(f"| {p['mode']} | {knob} | {p['final_mean']:.2f} ± {p['final_ci95']:.2f} | "
                      f"{p['iqm']:.2f} [{p['iqm_ci95'][0]:.2f}, {p['iqm_ci95'][1]:.2f}] | {vs} | {ctl} |")
@@ -162,15 +173,19 @@ def plot(points, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.5, 4), dpi=110)
+    off = {round(p["entropy_coef"], 4): p for p in points if p["mode"] == "off"}
     for i, mode in enumerate(m for m in MODES[1:] if any(p["mode"] == m for p in points)):
         ps = sorted((p for p in points if p["mode"] == mode), key=lambda p: p["beta"])
         b = [p["beta"] for p in ps]
         ax.errorbar(b, [p["final_mean"] for p in ps], yerr=[p["final_ci95"] for p in ps], marker="o", capsize=3,
                     color=f"C{i}", label=f"scalar/{mode}" if mode != "gradient" else "gradient")
-    for p in (p for p in points if p["mode"] == "off"):
-        ax.axhline(p["final_mean"], ls="--" if p["entropy_coef"] == 0.01 else ":", lw=1, color="k",
-                   alpha=1.0 if p["entropy_coef"] == 0.01 else 0.5,
-                   label=f"HAPPO, entropy_coef={p['entropy_coef']:g}")
+        ctl = [(p["beta"], off[matched_gain(mode, p["beta"])]) for p in ps if matched_gain(mode, p["beta"]) in off]
+        if ctl:
+            ax.errorbar([c[0] + 0.01 for c in ctl], [c[1]["final_mean"] for c in ctl],
+                        yerr=[c[1]["final_ci95"] for c in ctl], marker="s", mfc="none", ls=":", capsize=2,
+                        color=f"C{i}", alpha=0.7, label=f"matched controls of {'gradient' if mode == 'gradient' else 'scalar/' + mode}")
+    if 0.01 in off:
+        ax.axhline(off[0.01]["final_mean"], ls="--", lw=1, color="k", label="HAPPO, entropy_coef=0.01")
     ax.set_xlabel("beta")
     ax.set_ylabel("final eval team return (mean ± 95% CI)")
     ax.set_title("PEM ablation on spread")
@@ -188,8 +203,8 @@ def main(argv=None) -> int:
     previous = _study.previous_rows(json_path, a, fail, keys=keys) if a.resume else []
     runs = {r["mode"]: r for r in previous}
     for mode, cfg in a.configs.items():
-        if mode == "off" and mode in runs and sorted(p["entropy_coef"] for p in runs[mode]["points"]) != \
-                sorted(cfg.sweep["entropy_coef"]):
+        if mode == "off" and mode in runs and not set(cfg.sweep["entropy_coef"]) <= \
+                {p["entropy_coef"] for p in runs[mode]["points"]}:
             print(f"== off: the kept run swept entropy_coef {[p['entropy_coef'] for p in runs[mode]['points']]}, "
                   f"these modes need {list(cfg.sweep['entropy_coef'])}: trained again", flush=True)
             del runs[mode]
@@ -215,7 +230,7 @@ def result(a, runs: Dict[str, Dict[str, Any]]) -> Dict[str, Any]:
     return {"args": {"steps": a.steps, "seeds": a.seeds, "betas": a.betas, "modes": a.modes,
                      "mpe_version": a.mpe_version},
             "xla_flags": os.environ.get("XLA_FLAGS", ""),
-            "gains_at_beta_0.9": {m: effective_gain(m, BETA_REF) for m in MODES[1:]},
+            "matched_gains": {m: {str(b): matched_gain(m, b) for b in a.betas} for m in MODES[1:]},
             "runs": [runs[m] for m in MODES if m in runs], "points": points, "comparisons": comparisons(points)}
 
 

@@ -241,30 +241,33 @@ def test_pem_ablation_and_entropy_noise_tiny_runs(tmp_path, monkeypatch, capsys)
                     "--runs", str(tmp_path / "runs"), "--no-progress"]) == 0
     res = json.loads((res_dir / "pem_ablation.json").read_text())
     off = [p for p in res["points"] if p["mode"] == "off"]
-    assert [p["entropy_coef"] for p in off] == [0.01, 0.1717]       # plain and pnm's matched gain
+    assert [p["entropy_coef"] for p in off] == [0.01, 1.0, 0.1717]     # plain, pnm's matched gains at 0 and 0.9
     assert ab.control_coefs(["off"]) == [0.01, 0.05, 0.1717, 0.4757]    # off alone: every reading's gain
+    # gains that coincide are trained once: pnm and gradient both have gain 1 at beta = 0
+    assert ab.control_coefs(["pnm", "gradient"], [0.0, 0.5]) == [0.01, 1.0, 0.7115, 0.6325]
+    assert ab.matched_gain("paper", 0.0) == 0.5 and ab.matched_gain("paper", 0.99) == 0.005
     pnm = [p for p in res["points"] if p["mode"] == "pnm"]
     assert [p["beta"] for p in pnm] == [0.0, 0.9] and all(len(p["finals"]) == 2 for p in pnm)
     (c0, c9) = res["comparisons"]
-    assert c9["control_entropy_coef"] == 0.1717 and c9["control_matches_beta"] and not c0["control_matches_beta"]
-    assert 0 <= c9["p_vs_happo"] <= 1
+    assert (c0["control_entropy_coef"], c9["control_entropy_coef"]) == (1.0, 0.1717)   # each beta its own control
+    assert 0 <= c9["p_vs_happo"] <= 1 and 0 <= c0["p_vs_control"] <= 1
     assert ab.effective_gain("gradient", 0.9) == pytest.approx(0.4757, abs=1e-4)
     assert "| pnm | beta=0.9 |" in capsys.readouterr().out
     en = _load("experiments/entropy_noise.py")
     assert en.main(["--ablation", str(res_dir / "pem_ablation.json"), "--skip", "0", "--out", str(res_dir)]) == 0
     rows = json.loads((res_dir / "entropy_noise.json").read_text())["rows"]
-    assert len(rows) == 2 + 2 and all(r["var_mean"] > 0 for r in rows)
     assert "p_lower_var_than_happo" in rows[-1] and (res_dir / "entropy_noise.png").stat().st_size > 0
-    # pnm's points find their matched control (the off point with pnm's gain) among the groups
-    assert all(r["control_entropy_coef"] == 0.1717 and 0 <= r["p_lower_fast_var_than_control"] <= 1
-               for r in rows if r["mode"] == "pnm")
+    assert len(rows) == 3 + 2 and all(r["var_mean"] > 0 for r in rows)
+    # pnm's points find their matched control (the off point with pnm's gain at the point's beta)
+    assert [r["control_entropy_coef"] for r in rows if r["mode"] == "pnm"] == [1.0, 0.1717]
+    assert all(0 <= r["p_lower_fast_var_than_control"] <= 1 for r in rows if r["mode"] == "pnm")
     # --resume with another PEM reading: the kept off mode lacks its control, so off is trained again
     trained, train_row = [], ab._study.train_row
     monkeypatch.setattr(ab._study, "train_row", lambda cfg, *a, **k: trained.append(cfg.algo) or train_row(cfg, *a, **k))
     assert ab.main(["--steps", "96", "--seeds", "2", "--modes", "off,pnm,paper", "--betas", "0,0.9", "--out",
                     str(res_dir), "--runs", str(tmp_path / "runs"), "--no-progress", "--resume"]) == 0
     res = json.loads((res_dir / "pem_ablation.json").read_text())
-    assert [p["entropy_coef"] for p in res["points"] if p["mode"] == "off"] == [0.01, 0.05, 0.1717]
+    assert [p["entropy_coef"] for p in res["points"] if p["mode"] == "off"] == [0.01, 0.5, 0.05, 1.0, 0.1717]
     assert "trained again" in capsys.readouterr().out and trained == ["happo", "pem_happo"]   # off, paper; pnm kept
 
 
