@@ -1,4 +1,5 @@
-"""The paper's Table 1 measured: its eight algorithms on MPE spread and reference.
+"""The paper's Table 1 measured: its eight algorithms, and every other one that acts continuously, on
+MPE spread and reference.
 
 Continuous actions, HARL's MPE settings (``pemjax/configs/mpe.toml``), ``--seeds`` seeds trained at
 once per (env, algo) cell, on PettingZoo 1.22's v2 tasks by default (what the paper ran; ``--mpe-version
@@ -16,7 +17,8 @@ bootstrap 95% CI, per env and over both envs (stratified). The figure: eval curv
 bands, one panel per env (the paper's Fig. 1).
 
     python experiments/mpe_table1.py [--steps 2e6] [--seeds 8] [--envs spread,reference]
-        [--algos mappo,happo,pem_happo,haa2c,pem_haa2c,hatrpo,matd3,hatd3 (the default)]
+        [--algos mappo,happo,pem_happo,haa2c,pem_haa2c,hatrpo,matd3,hatd3,pem_hatrpo,pem_mappo,masac
+                 (the default: the paper's rows, then the registry's other continuous-action algorithms)]
         [--mpe-version v2|v3] [--resume]
         [--out experiments/results] [--runs runs/mpe_table1] [--no-progress]
 
@@ -37,6 +39,7 @@ import _study  # the sibling module: this script's directory is first on sys.pat
 if __name__ == "__main__":
     _study.single_threaded_eigen()
 
+from pemjax.algorithms import algos_for  # noqa: E402
 from pemjax.atomic import write_json  # noqa: E402
 from pemjax.cliutil import OneLineParser, failer  # noqa: E402
 from pemjax.config import load_config  # noqa: E402
@@ -58,13 +61,16 @@ PAPER = {
 }
 #: the paper's Table 1 rows (MATD3 / HATD3 are the off-policy family, on the same continuous tasks)
 TABLE1_ALGOS = tuple(PAPER["spread"])
+#: the default cells: the paper's rows, then every other algorithm of the registry that acts
+#: continuously (PEM+HATRPO, PEM+MAPPO, MASAC), which have no paper figure
+DEFAULT_ALGOS = TABLE1_ALGOS + tuple(a for a in algos_for(continuous=True) if a not in TABLE1_ALGOS)
 DEFAULT_STEPS = "2e6"
 fail = failer("mpe_table1")
 
 
 def parse_args(argv=None):
     p = OneLineParser(prog="mpe_table1", description=__doc__.splitlines()[0])
-    _study.add_common_arguments(p, "mpe_table1", DEFAULT_STEPS, ENVS, ENVS, TABLE1_ALGOS, default_seeds=8)
+    _study.add_common_arguments(p, "mpe_table1", DEFAULT_STEPS, ENVS, ENVS, DEFAULT_ALGOS, default_seeds=8)
     p.add_argument("--mpe-version", choices=("v2", "v3"), default="v2",
                    help="v2 (PettingZoo 1.22, the paper's tasks, default) or v3 (mpe2, this project's default env)")
     p.add_argument("--resume", action="store_true",

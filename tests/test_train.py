@@ -104,6 +104,10 @@ def test_train_runs_deterministic_and_seeds_differ(algo, extra):
     (["--set", "hidden=abc"], "integer"),
     (["--seed", "x"], "invalid int"),
     (["--set", "noequals"], "key=value"),
+    (["--sweep", "hidden=16,32"], "sweep.hidden"),            # shapes: not sweepable, named
+    (["--sweep", "ppo_epoch=1,2"], "neither shapes nor control flow"),
+    (["--sweep", "pem.beta=0,1.5"], "at sweep point pem.beta=1.5"),   # every point is validated
+    (["--sweep", "entropy_coef="], "non-empty"),
 ])
 def test_cli_bad_input_one_line_exit_2_nothing_written(tmp_path, capsys, argv, needle):
     out = tmp_path / "runs"
@@ -175,18 +179,28 @@ def test_chunk_plan(iters, every, ckpt, start, plan):
     assert sum(b * min(every, iters) + r for b, r in plan) == iters - start
 
 
-def test_a_sweep_point_equals_a_separate_run_with_that_value():
-    """PEM+HAPPO with pem.beta swept (traced) against a separate run with the last point's value baked
-    in (one separate compile: a point that got another point's value, or none, would differ)."""
+def test_every_sweep_point_equals_a_separate_run_with_that_value_and_the_sweep_compiles_once():
+    """PEM+HAPPO with pem.beta swept (traced), trained the way the trainer does (``CompiledChunks``:
+    all points x seeds in one compiled call), against a separate run per point with its value baked
+    in: a point that got another point's value, or none, would differ."""
+    from pemjax.train import CompiledChunks, Engine, chunk_plan
+
     cfg = load_config("spread", "pem_happo", {**TINY, "seeds": 2, "sweep": {"pem.beta": [0.0, 0.9]}})
-    train = make_train(cfg)
+    chunks = CompiledChunks(Engine(cfg))
     keys = jnp.tile(jax.random.split(jax.random.PRNGKey(0), 2), (2, 1))   # both points: the same seeds
-    out = jax.jit(jax.vmap(train))(keys, jnp.arange(4), train.engine.hparams())
-    for p, point in list(enumerate(cfg.sweep_points()))[-1:]:
+    state, out = chunks.init(keys), {"metrics": [], "eval": []}
+    for n_blocks, rem in chunk_plan(cfg):
+        state, met, ev = chunks.run(state, jnp.arange(4), n_blocks, rem)
+        out["metrics"].append(met)
+        out["eval"].append(ev)
+    assert len(chunks._compiled) == 1                                      # one compile for the sweep
+    out = {part: {k: np.concatenate([np.asarray(c[k]) for c in cs], axis=1) for k in cs[0]}
+           for part, cs in out.items()}
+    for p, point in enumerate(cfg.sweep_points()):
         alone = jax.jit(jax.vmap(make_train(cfg.at_point(point))))(keys[:2])
         for part in ("metrics", "eval"):
             for k, v in alone[part].items():
-                np.testing.assert_allclose(np.asarray(out[part][k])[2 * p:2 * p + 2], np.asarray(v),
+                np.testing.assert_allclose(out[part][k][2 * p:2 * p + 2], np.asarray(v),
                                            rtol=1e-5, atol=1e-5, err_msg=f"{point} {part}/{k}")
     # the two points really differ (beta = 0 vs 0.9 changes the PEM term)
-    assert not np.allclose(np.asarray(out["metrics"]["pem_term"])[:2], np.asarray(out["metrics"]["pem_term"])[2:])
+    assert not np.allclose(out["metrics"]["pem_term"][:2], out["metrics"]["pem_term"][2:])
