@@ -62,3 +62,54 @@ def test_bootstrap_cis_are_seeded_contain_the_estimate_and_collapse_for_constant
     two = np.stack([x, np.zeros(8)], axis=1)
     _, (lo2, hi2) = iqm_ci(two)
     assert lo2 <= iqm(two) <= hi2
+
+
+def _exact_bootstrap_quantiles(statistic, arrays, qs=(0.025, 0.975)):
+    """The bootstrap distribution by enumeration: every stratified resample (each task's runs drawn
+    with replacement, independently per array and task) is equally likely. Returns the quantiles
+    at ``qs`` and, for each, the distance of ``q`` from the nearest jump of the distribution's CDF."""
+    import itertools
+
+    arrays = [np.asarray(a, float).reshape(len(a), -1) for a in arrays]
+    axes = [itertools.product(range(a.shape[0]), repeat=a.shape[0]) for a in arrays for _ in range(a.shape[1])]
+    values = []
+    for picks in itertools.product(*[list(ax) for ax in axes]):
+        it, resampled = iter(picks), []
+        for a in arrays:
+            resampled.append(np.stack([a[list(next(it)), t] for t in range(a.shape[1])], axis=1))
+        values.append(statistic(*resampled))
+    atoms, counts = np.unique(np.round(values, 12), return_counts=True)
+    cdf = np.cumsum(counts) / len(values)
+    out = []
+    for q in qs:
+        i = int(np.searchsorted(cdf, q))                     # the atom that holds quantile q
+        out.append((float(atoms[i]), float(min(abs(cdf[i] - q), abs(q - (cdf[i - 1] if i else 0.0))))))
+    return out
+
+
+@pytest.mark.parametrize("case", ["iqm one task", "iqm two tasks", "poi one task", "poi two tasks"])
+def test_bootstrap_cis_equal_the_enumerated_bootstrap_distribution(case):
+    """The percentile CIs of ``iqm_ci`` / ``probability_of_improvement_ci`` against the exact
+    bootstrap distribution, enumerated over every resample of small score sets (chosen so that
+    2.5% and 97.5% fall well inside one atom of it: the sampled quantile is then that atom)."""
+    from pemjax.stats import iqm, iqm_ci, probability_of_improvement, probability_of_improvement_ci
+
+    x1, y1 = [0.0, 1.0, 3.0, 7.0], [16.0, 12.0, 15.0]
+    x2, y2 = [[17.0, 15.0], [22.0, 2.0], [27.0, 13.0]], [[13.0, 28.0], [1.0, 12.0]]
+    px1, ix2 = [19.0, 0.0, 3.0, 9.0], [[0.0, 10.0], [1.0, 13.0], [4.0, 11.0]]
+    if case == "iqm one task":
+        stat, arrays, ci = iqm, [x1], lambda **k: iqm_ci(x1, **k)[1]
+    elif case == "iqm two tasks":
+        stat, arrays, ci = iqm, [ix2], lambda **k: iqm_ci(ix2, **k)[1]
+    elif case == "poi one task":
+        stat, arrays = probability_of_improvement, [px1, y1]
+        ci = lambda **k: probability_of_improvement_ci(px1, y1, **k)[1]        # noqa: E731
+    else:
+        stat, arrays = probability_of_improvement, [x2, y2]
+        ci = lambda **k: probability_of_improvement_ci(x2, y2, **k)[1]         # noqa: E731
+    (lo, m_lo), (hi, m_hi) = _exact_bootstrap_quantiles(stat, arrays)
+    # 2e4 resamples: the sampled CDF is within ~1.1e-3 (one sd) of the exact one, the margin > 1e-2
+    assert min(m_lo, m_hi) > 0.01, "a quantile sits at a jump of the CDF: pick other scores"
+    assert lo < hi
+    got = ci(n_boot=20_000, seed=3)
+    assert got == pytest.approx((lo, hi), abs=1e-9)
