@@ -1,7 +1,11 @@
-"""Smoke tests of benchmarks/bench_train.py, bench_env.py, bench_brax_backends.py, profile_train.py and the
-experiment scripts (learning_check, mamujoco_study, mamujoco_baselines; sar_fig3's are in test_sar_train.py): bad arguments are one-line errors (exit 2) before
-anything compiles; one minuscule run of each prints its table and writes its JSON (one jit
-compile each, tiny shapes; the MA-MuJoCo one is slow and needs brax)."""
+"""Smoke tests of the benchmark and experiment scripts (sar_fig3's are in test_sar_train.py,
+smac_table2's in test_smac_train.py): bad
+arguments are one-line errors (exit 2) before anything compiles; a minuscule run of each (one jit
+compile each, tiny shapes) prints its table and writes its JSON. In the default suite: bench_env,
+bench_train, bench_distributed, learning_check, mpe_table1, pem_ablation with entropy_noise.
+Marked slow (several compiles, or brax): bench_sweep, profile_train, mamujoco_study;
+bench_brax_backends and mamujoco_baselines need the [brax] extra and have only their argument
+checks here."""
 import dataclasses
 import importlib.util
 import json
@@ -112,6 +116,17 @@ def test_first_reaching_and_iters_per_call():
     assert bt.iters_per_call(0.7, 3.0) == 5      # ceil(3 / 0.7)
     assert bt.iters_per_call(8.0, 3.0) == 1
     assert bt.iters_per_call(0.01, 3.0) == 10
+
+
+def test_bench_env_tiny_run(tmp_path, capsys):
+    out = tmp_path / "env.json"
+    rep = _load("benchmarks/bench_env.py").main(["--envs", "spread", "--sizes", "1,4", "--steps", "5", "--reps", "1",
+                                                 "--no-peers", "--out", str(out)])
+    saved = json.loads(out.read_text())
+    ours = saved["envs"]["spread"]["ours"]
+    assert sorted(ours, key=int) == ["1", "4"] and all(v["steps_per_s"] > 0 for v in ours.values())
+    assert rep["envs"]["spread"]["ours"][4]["steps_per_s"] == ours["4"]["steps_per_s"]
+    assert "spread ours 4 envs" in capsys.readouterr().out
 
 
 def test_bench_train_tiny_run(tmp_path, capsys):
