@@ -17,9 +17,10 @@ the point's beta, when such a run is among the inputs). Compare with the filter 
 docs/PEM.md: only the gradient reading filters anything, and it amplifies fast components.
 
     python experiments/entropy_noise.py [--ablation experiments/results/pem_ablation.json]
-        [--runs RUN_DIR ...] [--skip 10] [--out experiments/results]
+        [--runs RUN_DIR ...] [--series entropy_noise_series.npz] [--skip 10] [--out experiments/results]
 
-Writes ``entropy_noise.json`` / ``.png``.
+Writes ``entropy_noise.json`` / ``.png`` and ``entropy_noise_series.npz`` (every run's config and
+entropy series: ``--series`` recomputes the study from it without the run directories).
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ from typing import Any, Dict, List, Optional, Tuple
 import numpy as np
 
 import _study  # the sibling module: this script's directory is first on sys.path
-from pemjax.atomic import save_figure, write_json
+from pemjax.atomic import atomic_write, save_figure, write_json
 from pemjax.cliutil import OneLineParser, failer
 from pemjax.config import config_from_dict
 from pemjax.stats import mean_ci95, probability_of_improvement_ci
@@ -50,6 +51,36 @@ def read_entropies(run_dir: Path) -> Tuple[Dict[str, Any], Dict[Tuple[int, int],
         series.setdefault((int(row.get("point", 0)), int(row["seed"])), []).append(
             (int(row["iteration"]), row["entropy_per_agent"]))
     return cfg, {k: np.asarray([h for _, h in sorted(v)], np.float64) for k, v in series.items()}
+
+
+def save_series(path: Path, run_dirs: List[Path], read: List[Tuple[Dict[str, Any], Dict]]) -> None:
+    """Every run's config and entropy series in one compressed file (``--series`` reads it back), so
+    the study can be recomputed without the run directories."""
+    import io
+
+    arrays = {"run_dirs": np.asarray([str(d) for d in run_dirs])}
+    for r, (cfg, series) in enumerate(read):
+        arrays[f"config_{r}"] = np.asarray(json.dumps(cfg))
+        for (p, s), h in series.items():
+            arrays[f"h_{r}_{p}_{s}"] = np.asarray(h, np.float64)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write(path, buf.getvalue())
+
+
+def load_series(path: Path) -> Tuple[List[Path], List[Tuple[Dict[str, Any], Dict]]]:
+    """``save_series``'s file -> (run directories, [(config, {(point, seed): entropies})])."""
+    try:
+        z = np.load(path)
+        run_dirs = [Path(str(d)) for d in z["run_dirs"]]
+        read = [(json.loads(str(z[f"config_{r}"])), {}) for r in range(len(run_dirs))]
+        for name in z.files:
+            if name.startswith("h_"):
+                r, p, s = (int(v) for v in name[2:].split("_"))
+                read[r][1][(p, s)] = z[name].astype(np.float64)
+    except (OSError, ValueError, KeyError) as e:
+        fail(f"{path} is not an entropy_noise series file ({e}); give the one entropy_noise.py wrote")
+    return run_dirs, read
 
 
 def increments_stats(h: np.ndarray, skip: int) -> Dict[str, Any]:
@@ -82,10 +113,12 @@ def label_of(cfg: Dict[str, Any], point: Dict[str, float]) -> Tuple[str, Optiona
     return mode, float(pem["beta"]), f"{mode}, beta={pem['beta']:g}"
 
 
-def analyse(run_dirs: List[Path], skip: int) -> List[Dict[str, Any]]:
+def analyse(run_dirs: List[Path], skip: int, read=None) -> List[Dict[str, Any]]:
+    """Per run and sweep point, the increments' statistics over its seeds. ``read``: the runs' (config,
+    series) already read (from ``load_series``); by default read from ``run_dirs``."""
     groups = []
-    for run_dir in run_dirs:
-        cfg, series = read_entropies(run_dir)
+    for i, run_dir in enumerate(run_dirs):
+        cfg, series = read[i] if read is not None else read_entropies(run_dir)
         for p, point in enumerate(config_from_dict(cfg).sweep_points()):
             stats = [increments_stats(series[(p, s)], skip) for s in range(cfg["seeds"]) if (p, s) in series]
             mode, beta, label = label_of(cfg, point)
@@ -183,25 +216,36 @@ def main(argv=None) -> int:
     p.add_argument("--ablation", default=str(_study.ROOT / "experiments" / "results" / "pem_ablation.json"),
                    help="pem_ablation.py's JSON, whose run directories are read (default experiments/results/...)")
     p.add_argument("--runs", nargs="*", default=None, metavar="RUN_DIR", help="run directories to read instead")
+    p.add_argument("--series", default=None, metavar="FILE",
+                   help="an entropy_noise_series.npz this script wrote: recompute from it, no run directories needed")
     p.add_argument("--skip", type=int, default=10, help="first iterations left out (the warm-up; default 10)")
     p.add_argument("--out", default=str(_study.ROOT / "experiments" / "results"), help="results directory")
     a = p.parse_args(argv)
     if a.skip < 0:
         fail(f"--skip {a.skip} must be >= 0")
-    if a.runs:
+    read = None
+    if a.series:
+        if not Path(a.series).is_file():
+            fail(f"--series {a.series} does not exist; give the entropy_noise_series.npz a run of this script wrote")
+        run_dirs, read = load_series(Path(a.series))
+    elif a.runs:
         run_dirs = [Path(r) for r in a.runs]
     else:
         path = Path(a.ablation)
         if not path.is_file():
             fail(f"{path} does not exist; run experiments/pem_ablation.py first or give --runs RUN_DIR ...")
         run_dirs = [Path(r["run_dir"]) for r in json.loads(path.read_text())["runs"]]
-    missing = [d for d in run_dirs if not (d / "metrics.jsonl").is_file()]
-    if missing:
-        fail(f"{missing[0]} has no metrics.jsonl; pass pemjax run directories")
-    groups = analyse(run_dirs, a.skip)
+    if read is None:
+        missing = [d for d in run_dirs if not (d / "metrics.jsonl").is_file()]
+        if missing:
+            fail(f"{missing[0]} has no metrics.jsonl; pass pemjax run directories (or --series FILE)")
+        read = [read_entropies(d) for d in run_dirs]
+    groups = analyse(run_dirs, a.skip, read)
     rows = summarise(groups)
     print(table(rows))
     out = Path(a.out)
+    if not a.series:
+        save_series(out / "entropy_noise_series.npz", run_dirs, read)
     write_json(out / "entropy_noise.json", {"args": {"runs": [str(d) for d in run_dirs], "skip": a.skip},
                                             "rows": rows, "spectra": groups})
     plot(groups, out / "entropy_noise.png")

@@ -276,6 +276,15 @@ def test_pem_ablation_and_entropy_noise_tiny_runs(tmp_path, monkeypatch, capsys)
     # pnm's points find their matched control (the off point with pnm's gain at the point's beta)
     assert [r["control_entropy_coef"] for r in rows if r["mode"] == "pnm"] == [1.0, 0.1717]
     assert all(0 <= r["p_lower_fast_var_than_control"] <= 1 for r in rows if r["mode"] == "pnm")
+    # the series file recomputes the same study without the run directories
+    again = tmp_path / "again"
+    (tmp_path / "runs").rename(tmp_path / "runs_away")
+    assert en.main(["--series", str(res_dir / "entropy_noise_series.npz"), "--skip", "0", "--out", str(again)]) == 0
+    assert json.loads((again / "entropy_noise.json").read_text())["rows"] == rows
+    (tmp_path / "runs_away").rename(tmp_path / "runs")
+    with pytest.raises(SystemExit):
+        en.main(["--series", str(res_dir / "entropy_noise.json"), "--out", str(again)])
+    assert "not an entropy_noise series file" in capsys.readouterr().err
     # --resume with another PEM reading: the kept off mode lacks its control, so off is trained again
     trained, train_row = [], ab._study.train_row
     monkeypatch.setattr(ab._study, "train_row", lambda cfg, *a, **k: trained.append(cfg.algo) or train_row(cfg, *a, **k))
