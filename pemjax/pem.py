@@ -234,12 +234,18 @@ def pem_gradient(
     _check_beta(beta)
     beta0 = beta if beta0 is None else beta0
     b0 = _concrete_float(beta0)
-    if b0 is None or not (math.isfinite(b0) and b0 >= 0.0):
+    if b0 is not None and not (math.isfinite(b0) and b0 >= 0.0):
         raise ValueError(f"pem: beta0={beta0!r} must be a finite number >= 0 (PNM's default is 1.0; None uses beta)")
     _check_finite_number(c_entropy, "c_entropy")
     _check_finite_number(coef, "coef")
-    b2 = float(beta) ** 2
-    norm = math.sqrt((1.0 + b0) ** 2 + b0**2)
+    # concrete momenta are folded in as Python constants; traced ones (a sweep) stay arrays
+    b = _concrete_float(beta)
+    b2 = b**2 if b is not None else jnp.square(beta)
+    if b0 is not None:
+        norm = math.sqrt((1.0 + b0) ** 2 + b0**2)
+    else:
+        b0 = beta0
+        norm = jnp.sqrt(jnp.square(1.0 + b0) + jnp.square(b0))
 
     def init_fn(params):
         zeros = lambda: jax.tree_util.tree_map(jnp.zeros_like, params)

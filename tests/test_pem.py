@@ -371,3 +371,22 @@ def test_frequency_response_script_measures_the_spec_gains(tmp_path):
     out = tmp_path / "fr.png"
     mod.plot(r, str(out), extra_betas=(), n_steps=480)
     assert out.stat().st_size > 1000
+
+
+@pytest.mark.parametrize("beta0", [None, 0.7])
+def test_gradient_mode_takes_traced_momenta(beta0):
+    """A sweep traces ``pem.beta`` (and ``pem.beta0``): the gradient mode must accept tracers and give
+    what the same values give as Python floats."""
+    gs = [{"w": jnp.asarray(np.random.default_rng(t).normal(size=(3,)), jnp.float32)} for t in range(6)]
+
+    def run(beta, b0):
+        tx = pem_gradient(beta=beta, beta0=b0, c_entropy=C_ENT, coef=COEF)
+        state, outs = tx.init(gs[0]), []
+        for g in gs:
+            d, state = tx.update(g, state)
+            outs.append(d["w"])
+        return jnp.stack(outs)
+
+    concrete = run(0.9, beta0)
+    traced = jax.jit(lambda b, b0: run(b, None if beta0 is None else b0))(jnp.float32(0.9), jnp.float32(0.7))
+    np.testing.assert_allclose(np.asarray(traced), np.asarray(concrete), rtol=1e-6, atol=1e-7)
