@@ -65,6 +65,7 @@ def save_series(path: Path, run_dirs: List[Path], read: List[Tuple[Dict[str, Any
             arrays[f"h_{r}_{p}_{s}"] = np.asarray(h, np.float64)
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
+    path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(path, buf.getvalue())
 
 
