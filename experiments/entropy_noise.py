@@ -114,12 +114,11 @@ def label_of(cfg: Dict[str, Any], point: Dict[str, float]) -> Tuple[str, Optiona
     return mode, float(pem["beta"]), f"{mode}, beta={pem['beta']:g}"
 
 
-def analyse(run_dirs: List[Path], skip: int, read=None) -> List[Dict[str, Any]]:
-    """Per run and sweep point, the increments' statistics over its seeds. ``read``: the runs' (config,
-    series) already read (from ``load_series``); by default read from ``run_dirs``."""
+def analyse(run_dirs: List[Path], skip: int, read: List[Tuple[Dict[str, Any], Dict]]) -> List[Dict[str, Any]]:
+    """Per run and sweep point, the increments' statistics over its seeds; ``read``: each run's
+    (config, series), from ``read_entropies`` or ``load_series``."""
     groups = []
-    for i, run_dir in enumerate(run_dirs):
-        cfg, series = read[i] if read is not None else read_entropies(run_dir)
+    for run_dir, (cfg, series) in zip(run_dirs, read):
         for p, point in enumerate(config_from_dict(cfg).sweep_points()):
             stats = [increments_stats(series[(p, s)], skip) for s in range(cfg["seeds"]) if (p, s) in series]
             mode, beta, label = label_of(cfg, point)
