@@ -571,3 +571,66 @@ def test_attack_order_whose_target_dies_passes_to_the_closest_enemy_in_range():
                      3, env.substeps)
     np.testing.assert_allclose(np.asarray(out.hp), [45.0, 45, 45, 0, 39, 45], rtol=1e-6)
     np.testing.assert_allclose(np.asarray(out.hp), ref["hp"], rtol=1e-5, atol=1e-5)
+
+
+# ---- episode starts -------------------------------------------------------------------------------------
+@pytest.mark.parametrize("env", [P5, T5], ids=["protoss", "terran"])
+def test_reset_draws_the_documented_start_distribution(env):
+    """4000 resets against the module docstring's episode rules: unit types at 0.45 / 0.45 / 0.10 and
+    the same for both teams, no medivac-only team; half *reflect* starts (allies in the left half,
+    enemies at the mirror images), half *surrounded* (allies within 1 of the centre, enemies in 1..4
+    groups, uniform, on distinct diagonals at a distance in [6, 9], each within 1 of its group's
+    point); every unit at full hp / shield, cooldowns uniform in [0, cooldown)."""
+    k, n = 4000, env.n_units
+    _, s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), k))
+    s = jax.tree_util.tree_map(np.asarray, s)
+    utype = s.utype
+    np.testing.assert_array_equal(utype[:, :n], utype[:, n:])
+    freq = np.bincount(utype[:, :n].ravel(), minlength=3) / utype[:, :n].size
+    np.testing.assert_allclose(freq, [0.45, 0.45, 0.10], atol=0.015)
+    assert not np.any(np.all(utype[:, :n] == 2, axis=1)) or env.race == "protoss"
+    table = R.unit_types(env.race, np.arange(3))
+    np.testing.assert_array_equal(s.hp, np.array([t.hp for t in table])[utype])
+    np.testing.assert_array_equal(s.shield, np.array([t.shield for t in table])[utype])
+    cd_max = np.array([t.cooldown for t in table])[utype]
+    frac = s.cooldown[cd_max > 0] / cd_max[cd_max > 0]
+    assert np.all((frac >= 0) & (frac < 1)) and abs(frac.mean() - 0.5) < 0.02
+    assert np.all(s.cooldown[cd_max == 0] == 0)
+
+    pos = s.pos
+    ally, enemy = pos[:, :n], pos[:, n:]
+    reflect = np.all(np.abs(enemy[..., 0] - (32.0 - ally[..., 0])) < 1e-4, axis=1) & np.all(
+        np.abs(enemy[..., 1] - ally[..., 1]) < 1e-6, axis=1)
+    assert abs(reflect.mean() - 0.5) < 0.03
+    a = ally[reflect]
+    assert np.all((a[..., 0] >= 0) & (a[..., 0] <= 16) & (a[..., 1] >= 0) & (a[..., 1] <= 32))
+    assert a[..., 0].std() > 4 and a[..., 1].std() > 8          # spread over the half, not a point
+    sur_ally, sur_enemy = ally[~reflect] - 16.0, enemy[~reflect] - 16.0
+    assert np.all(np.abs(sur_ally) <= 1.0 + 1e-5)
+    quadrant = (sur_enemy[..., 0] > 0) * 2 + (sur_enemy[..., 1] > 0)         # which diagonal
+    diag = np.stack([np.where(sur_enemy[..., 0] > 0, 1.0, -1.0), np.where(sur_enemy[..., 1] > 0, 1.0, -1.0)],
+                    -1) / np.sqrt(2.0)
+    along = np.sum(sur_enemy * diag, -1)
+    across = np.abs(sur_enemy[..., 0] * diag[..., 1] - sur_enemy[..., 1] * diag[..., 0])
+    assert np.all((along >= 6 - np.sqrt(2) - 1e-4) & (along <= 9 + np.sqrt(2) + 1e-4))
+    assert np.all(across <= np.sqrt(2) + 1e-4)
+    groups = np.array([len(set(q)) for q in quadrant])
+    counts = np.bincount(groups, minlength=5)[1:] / len(groups)
+    np.testing.assert_allclose(counts, 0.25, atol=0.035)
+    # which enemy joins which group is random too: with 2 groups of a random split of 5 (sizes 3 / 2),
+    # enemies 0 and 1 share a diagonal with probability (3 * 2 + 2 * 1) / (5 * 4) = 0.4
+    two = groups == 2
+    np.testing.assert_allclose(np.mean(quadrant[two, 0] == quadrant[two, 1]), 0.4, atol=0.08)
+    # one distance per episode: enemies of one episode agree on it within the jitter
+    spread = along.max(1) - along.min(1)
+    assert np.all(spread <= 2 * np.sqrt(2) + 1e-4)
+    np.testing.assert_allclose(np.mean(along.mean(1)), 7.5, atol=0.1)
+
+
+def test_start_ranks_are_a_permutation_even_with_ties():
+    """The start's random orders (diagonals, group membership) come from ranks of uniforms; a tie of
+    two float32 draws must still give a permutation (else a group could get no diagonal)."""
+    from envs.smac.env import StarCraftLike
+    u = jnp.array([0.5, 0.5, 0.1, 0.5, 0.9], jnp.float32)
+    np.testing.assert_array_equal(np.asarray(StarCraftLike._ranks(u)), [1, 2, 0, 3, 4])
+    np.testing.assert_array_equal(np.sort(np.asarray(StarCraftLike._ranks(jnp.zeros(4)))), np.arange(4))

@@ -169,50 +169,68 @@ class StarCraftLike(MultiAgentEnv):
         return self.t[key][state.utype]
 
     # ---- reset --------------------------------------------------------------------------------
-    def _composition(self, key: jax.Array, n: int) -> jax.Array:
-        k_type, k_fix = jax.random.split(key)
-        utype = jax.random.choice(k_type, 3, (n,), p=jnp.asarray(U.TYPE_PROBS)).astype(jnp.int32)
+    def _composition(self, u: jax.Array, u_fix: jax.Array) -> jax.Array:
+        """Unit types from uniforms ``u [n]`` (inverse CDF of ``TYPE_PROBS``) and ``u_fix`` (the
+        terran redraw of a medivac-only team's first unit)."""
+        edges = np.cumsum(U.TYPE_PROBS)[:-1]
+        utype = sum((u >= e).astype(jnp.int32) for e in edges)
         if self.race == "terran":   # never a team of medivacs only
-            fix = jax.random.bernoulli(k_fix).astype(jnp.int32)
+            fix = (u_fix < 0.5).astype(jnp.int32)
             utype = utype.at[0].set(jnp.where(jnp.all(utype == 2), fix, utype[0]))
         return utype
 
-    def _positions(self, key: jax.Array) -> jax.Array:
+    @staticmethod
+    def _ranks(u: jax.Array) -> jax.Array:
+        """``[k]`` the rank of each of ``u``'s values (ties broken by position, so always a
+        permutation of ``0..k-1``; a uniformly random one when ``u`` is uniform noise): pairwise
+        comparisons instead of a sort."""
+        k = u.shape[0]
+        before = (u[None, :] < u[:, None]) | ((u[None, :] == u[:, None]) & (np.arange(k)[None, :] < np.arange(k)[:, None]))
+        return jnp.sum(before, axis=1).astype(jnp.int32)
+
+    def _positions(self, u: dict) -> jax.Array:
         n, m = self.n_units, self.n_enemies
-        k_mode, k_ally, k_enemy, k_c, k_g, k_perm, k_d, k_j = jax.random.split(key, 8)
+        half = jnp.array([16.0, 32.0])
         # reflect: allies in the left half, enemies mirrored (enemies beyond N reuse ally points)
-        ally = jax.random.uniform(k_ally, (n, 2), minval=jnp.array([0.0, 0.0]), maxval=jnp.array([16.0, 32.0]))
-        extra = jax.random.uniform(k_enemy, (max(m - n, 0), 2), minval=jnp.array([0.0, 0.0]),
-                                   maxval=jnp.array([16.0, 32.0]))
-        src = jnp.concatenate([ally, extra])[:m]
+        ally = u["ally"] * half
+        src = jnp.concatenate([ally, u["extra"] * half])[:m]
         reflect = jnp.concatenate([ally, jnp.stack([MAP_SIZE - src[:, 0], src[:, 1]], -1)])
         # surrounded: allies at the centre, enemies in groups on distinct diagonals
         centre = jnp.full((2,), MAP_SIZE / 2)
-        ally_c = centre + jax.random.uniform(k_c, (n, 2), minval=-1.0, maxval=1.0)
-        n_groups = jax.random.randint(k_g, (), 1, min(4, m) + 1)
-        diagonals = jnp.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]]) / math.sqrt(2.0)
-        k_dg, k_as = jax.random.split(k_perm)
-        diag = jax.random.permutation(k_dg, diagonals)
-        group = jax.random.permutation(k_as, m) % n_groups          # every group gets a unit
-        dist = jax.random.uniform(k_d, (), minval=6.0, maxval=9.0)
-        enemy_c = centre + diag[group] * dist + jax.random.uniform(k_j, (m, 2), minval=-1.0, maxval=1.0)
+        ally_c = centre + (2.0 * u["ally_c"] - 1.0)
+        most = min(4, m)
+        n_groups = 1 + jnp.minimum(jnp.floor(u["groups"] * most), most - 1).astype(jnp.int32)
+        diagonals = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]], np.float32) / math.sqrt(2.0)
+        # diagonal of group k: the one whose rank is k (a random order of the four)
+        diag = (self._ranks(u["diag"])[None, :] == jnp.arange(4)[:, None]).astype(jnp.float32) @ diagonals
+        group = self._ranks(u["group"]) % n_groups          # a random permutation: every group gets a unit
+        dist = 6.0 + 3.0 * u["dist"]
+        enemy_c = centre + diag[group] * dist + (2.0 * u["jitter"] - 1.0)
         surround = jnp.concatenate([ally_c, enemy_c])
-        pos = jnp.where(jax.random.bernoulli(k_mode), reflect, surround)
+        pos = jnp.where(u["mode"] < 0.5, reflect, surround)
         return jnp.clip(pos, 0.0, MAP_SIZE)
 
     def reset(self, key: jax.Array) -> Tuple[jax.Array, SMACState]:
-        k_ally, k_enemy, k_pos, k_cd = jax.random.split(key, 4)
-        ally = self._composition(k_ally, self.n_units)
+        # every random number of the episode's start in one draw (one pass of the generator)
+        n, m = self.n_units, self.n_enemies
+        shapes = {"ally_types": (n,), "ally_fix": (), "enemy_types": (m,), "enemy_fix": (), "mode": (),
+                  "ally": (n, 2), "extra": (max(m - n, 0), 2), "ally_c": (n, 2), "groups": (), "diag": (4,),
+                  "group": (m,), "dist": (), "jitter": (m, 2), "cooldown": (self.n_all,)}
+        sizes = [int(np.prod(s)) for s in shapes.values()]
+        flat = jax.random.uniform(key, (sum(sizes),))
+        offsets = np.cumsum([0] + sizes)
+        u = {k: flat[o:o + z].reshape(s) for (k, s), o, z in zip(shapes.items(), offsets, sizes)}
+        ally = self._composition(u["ally_types"], u["ally_fix"])
         if self.n_enemies == self.n_units:
             enemy = ally
         else:
-            enemy = self._composition(k_enemy, self.n_enemies)
+            enemy = self._composition(u["enemy_types"], u["enemy_fix"])
         utype = jnp.concatenate([ally, enemy])
         t = self.t
         zeros = jnp.zeros((self.n_all,), jnp.float32)
         state = SMACState(
-            pos=self._positions(k_pos), hp=t["hp"][utype], shield=t["shield"][utype],
-            cooldown=jax.random.uniform(k_cd, (self.n_all,)) * t["cooldown"][utype],
+            pos=self._positions(u), hp=t["hp"][utype], shield=t["shield"][utype],
+            cooldown=u["cooldown"] * t["cooldown"][utype],
             energy=jnp.where(t["healer"][utype], U.ENERGY_START, 0.0).astype(jnp.float32),
             since_damage=zeros, utype=utype, last_action=jnp.zeros((self.n_units,), jnp.int32),
             damage_credit=jnp.zeros((), jnp.float32), step=jnp.zeros((), jnp.int32))
@@ -258,7 +276,7 @@ class StarCraftLike(MultiAgentEnv):
 
     # ---- orders -------------------------------------------------------------------------------
     def _orders_from_actions(self, state: SMACState, actions: jax.Array):
-        """Legal actions -> (executed actions [N], target [U] (-1 none), move [U, 2])."""
+        """Legal actions -> the allies' (executed actions [N], target [N] (unit index, -1 none), move [N, 2])."""
         n = self.n_units
         avail = self.avail_actions(state)
         alive = state.hp[:n] > 0
@@ -270,57 +288,70 @@ class StarCraftLike(MultiAgentEnv):
         is_move = (act >= FIRST_MOVE) & (act < FIRST_TARGET)
         direction = jnp.asarray(MOVES)[jnp.clip(act - FIRST_MOVE, 0, 3)]
         move = jnp.where(is_move[:, None], direction * (self.of("speed", state)[:n] * self.dt)[:, None], 0.0)
-        pad_t = jnp.full((self.n_enemies,), -1, jnp.int32)
-        pad_m = jnp.zeros((self.n_enemies, 2), jnp.float32)
-        return act, jnp.concatenate([target.astype(jnp.int32), pad_t]), jnp.concatenate([move, pad_m])
+        return act, target.astype(jnp.int32), move
 
-    def _toward(self, state: SMACState, point: jax.Array, ok: jax.Array) -> jax.Array:
-        """``[U, 2]`` displacement of one sub-step toward ``point [U, 2]`` (never past it)."""
-        delta = point - state.pos
+    def _toward(self, pos: jax.Array, speed: jax.Array, point: jax.Array, ok: jax.Array) -> jax.Array:
+        """``[R, 2]`` displacement of one sub-step from ``pos`` toward ``point`` (never past it)."""
+        delta = point - pos
         d = jnp.sqrt(jnp.sum(jnp.square(delta), -1) + 1e-12)
-        step = jnp.minimum(self.of("speed", state) * self.dt, d)
+        step = jnp.minimum(speed * self.dt, d)
         return jnp.where(ok[:, None], delta / d[:, None] * step[:, None], 0.0)
 
     def scripted_orders(self, state: SMACState, team: int):
         """The built-in opponent's orders for the units of ``team`` (0 allies, 1 enemies): target [U]
         (-1 for none and for the other team's units) and move [U, 2]."""
-        target, move = self._scripted_all(state)
+        target, move = self._scripted(state, 0, self.n_all)
         mine = jnp.asarray(self.team == team)
         return jnp.where(mine, target, -1), jnp.where(mine[:, None], move, 0.0)
 
-    def _scripted_all(self, state: SMACState, geo=None):
-        """The script's orders for every unit of both teams at once (-1 / 0 for the dead)."""
+    def _scripted(self, state: SMACState, lo: int, hi: int, geo=None):
+        """The script's orders for units ``lo..hi-1`` (target ``[hi-lo]``, move ``[hi-lo, 2]``; -1 /
+        0 for the dead). Only those rows are computed: a step needs the enemies' orders only."""
+        rows = slice(lo, hi)
         team = jnp.asarray(self.team)
-        mine = team[:, None] == team[None, :]        # [U, V]: v is on u's team
+        mine = team[rows, None] == team[None, :]     # [R, V]: v is on u's team
         foe = ~mine
         alive = state.hp > 0
         d, edge = self._geometry(state) if geo is None else geo
-        healer = self.of("healer", state)
+        d, edge = d[rows], edge[rows]
+        pos = state.pos[rows]
+        healer = self.of("healer", state)[rows]
+        rng = self.of("range", state)[rows]
         big = jnp.float32(1e9)
         # attackers: closest living foe in range; else closest visible foe; else the foes' centre
         foe_alive = foe & alive[None]
-        in_range = foe_alive & (edge <= self.of("range", state)[:, None] + U.RANGE_SLACK)
+        in_range = foe_alive & (edge <= rng[:, None] + U.RANGE_SLACK)
         target = jnp.argmin(jnp.where(in_range, d, big), axis=1)
         has_target = jnp.any(in_range, axis=1)
-        visible = foe_alive & (d <= self.of("sight", state)[:, None])
+        visible = foe_alive & (d <= self.of("sight", state)[rows, None])
         closest = jnp.argmin(jnp.where(visible, d, big), axis=1)
         n_foe = jnp.maximum(jnp.sum(foe_alive, axis=1), 1)
         foe_centre = (foe_alive.astype(jnp.float32) @ state.pos) / n_foe[:, None]
         goal = jnp.where(jnp.any(visible, axis=1)[:, None], state.pos[closest], foe_centre)
-        attacker_move = self._toward(state, goal, jnp.any(foe_alive, axis=1) & ~has_target)
+        speed = self.of("speed", state)[rows]
+        attacker_move = self._toward(pos, speed, goal, jnp.any(foe_alive, axis=1) & ~has_target)
         # healers: most damaged healable teammate in range; else the army's centre
-        healable = self._heal_target_ok(state) & (edge <= self.of("range", state)[:, None] + U.RANGE_SLACK)
+        healable = self._heal_target_ok(state)[rows] & (edge <= rng[:, None] + U.RANGE_SLACK)
         frac = state.hp / self.of("hp", state)
         heal_target = jnp.argmin(jnp.where(healable, frac[None], big), axis=1)
         has_heal = jnp.any(healable, axis=1)
-        army = mine & (alive & ~healer)[None]
+        army = mine & (alive & ~self.of("healer", state))[None]
         n_army = jnp.sum(army, axis=1)
         army_centre = (army.astype(jnp.float32) @ state.pos) / jnp.maximum(n_army, 1)[:, None]
-        far = jnp.sqrt(jnp.sum(jnp.square(army_centre - state.pos), -1)) > 1.0
-        healer_move = self._toward(state, army_centre, (n_army > 0) & ~has_heal & far)
+        far = jnp.sqrt(jnp.sum(jnp.square(army_centre - pos), -1)) > 1.0
+        healer_move = self._toward(pos, speed, army_centre, (n_army > 0) & ~has_heal & far)
         target = jnp.where(healer, jnp.where(has_heal, heal_target, -1), jnp.where(has_target, target, -1))
         move = jnp.where(healer[:, None], healer_move, attacker_move)
-        return jnp.where(alive, target, -1).astype(jnp.int32), jnp.where(alive[:, None], move, 0.0)
+        return jnp.where(alive[rows], target, -1).astype(jnp.int32), jnp.where(alive[rows, None], move, 0.0)
+
+    def _acquire(self, state: SMACState, geo) -> jax.Array:
+        """``[N]`` each ally's automatic target: the closest living enemy in its range (-1 if none)."""
+        n = self.n_units
+        d, edge = geo
+        alive = state.hp > 0
+        in_range = alive[None, n:] & (edge[:n, n:] <= self.of("range", state)[:n, None] + U.RANGE_SLACK)
+        target = n + jnp.argmin(jnp.where(in_range, d[:n, n:], jnp.float32(1e9)), axis=1)
+        return jnp.where(jnp.any(in_range, axis=1) & alive[:n], target, -1).astype(jnp.int32)
 
     # ---- the combat sub-step --------------------------------------------------------------------
     def _hits(self, state: SMACState, fire: jax.Array, target: jax.Array, edge: jax.Array):
@@ -401,19 +432,18 @@ class StarCraftLike(MultiAgentEnv):
         state = state.replace(pos=pos, hp=hp, shield=shield, cooldown=cooldown, energy=energy, since_damage=since)
         return state, credit, kills
 
-    def _advance(self, state: SMACState, ally_orders: Callable[[SMACState, Tuple[jax.Array, jax.Array]],
-                                                                Tuple[jax.Array, jax.Array]]):
-        """All sub-steps of one step; the enemies follow the script, the allies
-        ``ally_orders(state, script)`` (``script``: the script's (target [U], move [U, 2]) this sub-step)."""
-        enemy = jnp.asarray(self.team == 1)
+    def _advance(self, state: SMACState, ally_orders: Callable[[SMACState, Any], Tuple[jax.Array, jax.Array]]):
+        """All sub-steps of one step; the enemies follow the script, the allies ``ally_orders(state,
+        geo)`` (``geo``: the sub-step's ``_geometry``): their target ``[N]`` and move ``[N, 2]``."""
+        n = self.n_units
 
         def body(carry, _):
             st, credit, kills = carry
             geo = self._geometry(st)
-            s_target, s_move = self._scripted_all(st, geo)
-            a_target, a_move = ally_orders(st, (s_target, s_move))
-            target = jnp.where(enemy, s_target, a_target)
-            move = jnp.where(enemy[:, None], s_move, a_move)
+            e_target, e_move = self._scripted(st, n, self.n_all, geo)
+            a_target, a_move = ally_orders(st, geo)
+            target = jnp.concatenate([a_target, e_target])
+            move = jnp.concatenate([a_move, e_move])
             st, c, k = self._substep(st, target, move, geo)
             return (st, credit + c, kills + k), None
 
@@ -439,13 +469,14 @@ class StarCraftLike(MultiAgentEnv):
 
     def step(self, key: jax.Array, state: SMACState, actions: jax.Array):
         del key  # the dynamics are deterministic given the state
+        n = self.n_units
         act, target, move = self._orders_from_actions(state, self.check_actions(actions))
-        attack = target >= self.n_units          # attack orders (heal targets are allies)
+        attack = target >= n                     # attack orders (heal targets are allies)
 
-        def orders(st, script):
+        def orders(st, geo):
             # an attack order whose target died passes to the closest living enemy in range
             lost = attack & ~(st.hp[jnp.clip(target, 0, self.n_all - 1)] > 0)
-            return jnp.where(lost, script[0], target), move
+            return jnp.where(lost, self._acquire(st, geo), target), move
 
         state, credit, kills = self._advance(state.replace(last_action=act), orders)
         return self._finish(state, credit, kills)
@@ -453,7 +484,7 @@ class StarCraftLike(MultiAgentEnv):
     def mirror_step(self, key: jax.Array, state: SMACState):
         """A step in which the allies follow the opponent's script too (the mirror match)."""
         del key
-        state, credit, kills = self._advance(state, lambda st, script: script)
+        state, credit, kills = self._advance(state, lambda st, geo: self._scripted(st, 0, self.n_units, geo))
         return self._finish(state, credit, kills)
 
     def sample_actions(self, key: jax.Array) -> jax.Array:
