@@ -2,7 +2,8 @@
 smac_table2's in test_smac_train.py): bad
 arguments are one-line errors (exit 2) before anything compiles; a minuscule run of each (one jit
 compile each, tiny shapes) prints its table and writes its JSON. In the default suite: bench_env,
-bench_train, bench_distributed, learning_check, mpe_table1, pem_ablation with entropy_noise.
+bench_train, bench_distributed, offpolicy_flops, learning_check, mpe_table1, pem_ablation with
+entropy_noise.
 Marked slow (several compiles, or brax): bench_sweep, profile_train, mamujoco_study;
 bench_brax_backends and mamujoco_baselines need the [brax] extra and have only their argument
 checks here."""
@@ -376,3 +377,21 @@ def test_profile_train_tiny_run(capsys):
     assert "env alone:" in out and "1 epoch(s):" in out and "2 epoch(s):" in out and "split at the config's" in out
     with pytest.raises(SystemExit):
         mod.main(["--algo", "masac", "--seeds", "1"])
+
+
+def test_offpolicy_flops_agree_with_a_hand_count(capsys):
+    """XLA's flop count of MATD3's critic update is within 30 % of a count by hand: 2 flops per
+    multiply-add, the target actors and twin target critics forward, the twin critics forward and
+    backward (backward = 2 forwards); and the script's rate follows from it."""
+    mod = _load("benchmarks/offpolicy_flops.py")
+    out = mod.main(["--steps", "1e6", "--seeds", "2", "--minutes", "10"])
+    h1, h2 = out["hidden"]
+    n, b = out["num_agents"], out["batch"]
+    mlp = lambda d_in, d_out: d_in * h1 + h1 * h2 + h2 * d_out
+    critic = mlp(out["global_state_dim"] + n * out["action_dim"], 1)
+    actor = mlp(out["obs_dim"], out["action_dim"])
+    hand = 2 * b * (n * actor + 2 * critic + 3 * 2 * critic)
+    assert 0.7 * hand < out["critic_update"] < 1.3 * hand, (out["critic_update"], hand)
+    assert out["per_iteration"] == out["groups"] * (out["policy_freq"] * out["critic_update"] + out["actor_update"])
+    assert out["needed_flops_per_s"] == pytest.approx(out["per_iteration"] * 1e6 / out["steps_per_iteration"] * 2 / 600)
+    assert "GFLOP/s sustained" in capsys.readouterr().out
