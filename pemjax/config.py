@@ -122,6 +122,8 @@ class Config:
     share_q_params: bool = True
     mixer_embed: int = 32
     hypernet_hidden: int = 64
+    #: QMIX: scale of the initial kernels of the hypernetworks' weight outputs (1 = flax's default)
+    mixer_init_scale: float = 1.0
     huber_delta: float = 10.0
     use_huber: bool = True
     value_clip: bool = True
@@ -456,7 +458,7 @@ def _validate_offpolicy(cfg: Config, env) -> None:
     for key in ("expl_noise", "policy_noise", "noise_clip"):
         if not (getattr(cfg, key) >= 0 and math.isfinite(getattr(cfg, key))):
             _fail(key, getattr(cfg, key), "must be a finite number >= 0")
-    for key in ("alpha", "alpha_lr"):
+    for key in ("alpha", "alpha_lr", "mixer_init_scale"):
         if not (getattr(cfg, key) > 0 and math.isfinite(getattr(cfg, key))):
             _fail(key, getattr(cfg, key), "must be a finite number > 0")
 

@@ -185,16 +185,22 @@ class QMixer(nn.Module):
     num_agents: int
     embed: int = 32
     hyper_hidden: int = 64
+    #: multiplies the initial kernels of the two weight-generating output layers (``hyper_w1``,
+    #: ``hyper_w2``; 1 = flax's default LeCun normal). A small scale starts the mixer with small
+    #: mixing weights, so that ``W1 q`` stays out of the ELU's saturated range when the agents'
+    #: values are large and negative
+    init_scale: float = 1.0
 
     @nn.compact
     def __call__(self, q, state):
         n, e = self.num_agents, self.embed
+        out_init = nn.initializers.variance_scaling(self.init_scale ** 2, "fan_in", "truncated_normal")
         h1 = nn.relu(nn.Dense(self.hyper_hidden, name="hyper_w1_hidden")(state))
-        w1 = jnp.abs(nn.Dense(e * n, name="hyper_w1")(h1)).reshape(state.shape[:-1] + (n, e))
+        w1 = jnp.abs(nn.Dense(e * n, name="hyper_w1", kernel_init=out_init)(h1)).reshape(state.shape[:-1] + (n, e))
         b1 = nn.Dense(e, name="hyper_b1")(state)
         hidden = nn.elu(jnp.einsum("...n,...ne->...e", q, w1) + b1)
         h2 = nn.relu(nn.Dense(self.hyper_hidden, name="hyper_w2_hidden")(state))
-        w2 = jnp.abs(nn.Dense(e, name="hyper_w2")(h2))
+        w2 = jnp.abs(nn.Dense(e, name="hyper_w2", kernel_init=out_init)(h2))
         b2 = nn.Dense(1, name="hyper_b2")(nn.relu(nn.Dense(e, name="hyper_b2_hidden")(state)))[..., 0]
         return jnp.sum(hidden * w2, axis=-1) + b2
 

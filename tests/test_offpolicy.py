@@ -229,6 +229,32 @@ def test_qmix_is_monotonic_and_reduces_to_vdn_with_unit_weights():
     np.testing.assert_allclose(np.asarray(vdn.apply({"params": pp}, q, s)), np.asarray(q.sum(-1)), rtol=1e-5, atol=1e-3)
 
 
+def test_qmix_mixer_init_scale_scales_only_the_weight_outputs():
+    """``init_scale`` multiplies the initial kernels of hyper_w1 / hyper_w2 exactly (same key), leaves
+    every other parameter as flax's default initialisation gives it, and keeps the mixer monotonic;
+    at large negative agent values (spread's are ~ -130) the default mixer's ELU saturates (no
+    gradient reaches the agents), the small-scale one's does not."""
+    args = (jax.random.PRNGKey(0), jnp.zeros((3,)), jnp.zeros((6,)))
+    base = QMixer(num_agents=3, embed=8).init(*args)["params"]
+    small = QMixer(num_agents=3, embed=8, init_scale=0.01).init(*args)["params"]
+    # the default is flax's LeCun normal: variance 1 / fan_in (64 hidden units in)
+    assert np.var(np.asarray(base["hyper_w1"]["kernel"])) == pytest.approx(1 / 64, rel=0.15)
+    for name in base:
+        for leaf in base[name]:
+            want = base[name][leaf] * (0.01 if name in ("hyper_w1", "hyper_w2") and leaf == "kernel" else 1.0)
+            np.testing.assert_allclose(np.asarray(small[name][leaf]), np.asarray(want), rtol=1e-6)
+    q = -130.0 + jax.random.normal(jax.random.PRNGKey(1), (64, 3))
+    s = jax.random.normal(jax.random.PRNGKey(2), (64, 6))
+
+    def grads(params, scale):
+        mixer = QMixer(num_agents=3, embed=8, init_scale=scale)
+        return jax.vmap(jax.grad(lambda q, s: mixer.apply({"params": params}, q, s)))(q, s)
+
+    g_base, g_small = grads(base, 1.0), grads(small, 0.01)
+    assert float(jnp.min(g_small)) >= 0.0
+    assert float(jnp.max(g_base)) < 1e-6 < float(jnp.min(g_small))
+
+
 def test_epsilon_greedy_only_picks_valid_actions_and_anneals():
     _, fam = _family("ddqn", epsilon_anneal_steps=1000)
     q = fam.learner
@@ -378,6 +404,7 @@ def test_nan_guard_stops_an_off_policy_run_with_the_last_good_checkpoint(tmp_pat
     ({"algo": "matd3", "buffer_size": 0}, "positive"),
     ({"algo": "ddqn", "env_kwargs": {"continuous": False}, "epsilon_finish": 1.5}, "[0, 1]"),
     ({"algo": "matd3", "pem": {"mode": "scalar"}}, "no PEM variant"),
+    ({"algo": "qmix", "env_kwargs": {"continuous": False}, "mixer_init_scale": 0.0}, "mixer_init_scale"),
 ])
 def test_bad_off_policy_configs_are_one_line_errors(over, needle):
     algo = over.pop("algo")

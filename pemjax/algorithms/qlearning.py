@@ -34,7 +34,8 @@ class QLearning:
         self.amask = jnp.asarray(env.action_mask)                                # [N, A] valid actions
         self.q_net = AgentMLP(PlainMLP(tuple(cfg.hidden), self.adim, cfg.activation, cfg.layer_norm), self.n,
                               env.obs_mask, shared=cfg.share_q_params)
-        self.mixer = QMixer(self.n, embed=cfg.mixer_embed, hyper_hidden=cfg.hypernet_hidden) if mix else None
+        self.mixer = (QMixer(self.n, embed=cfg.mixer_embed, hyper_hidden=cfg.hypernet_hidden,
+                             init_scale=cfg.mixer_init_scale) if mix else None)
         self.gs_dim = env.global_state_dim
         self.tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.actor_lr))
 
