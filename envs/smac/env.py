@@ -121,6 +121,15 @@ class SMACState:
     step: jax.Array
 
 
+def _exclusive_cumsum(x: jax.Array) -> jax.Array:
+    """Sum of the rows before each row (axis 0), unrolled: a handful of elementwise adds, where
+    ``cumsum`` becomes a reduce-window that costs more than the rest of the damage rule on CPU."""
+    rows = [jnp.zeros_like(x[0])]
+    for j in range(1, x.shape[0]):
+        rows.append(rows[-1] + x[j - 1])
+    return jnp.stack(rows)
+
+
 class StarCraftLike(MultiAgentEnv):
     """One race's ``n_units`` vs ``n_enemies`` battle (rules in the module docstring)."""
 
@@ -134,6 +143,8 @@ class StarCraftLike(MultiAgentEnv):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"smac: {name} must be an int >= 1; got {value!r}")
         t = U.table(race)
+        if np.any(t["damage"][~t["healer"]] <= 0):   # the damage rule reads "struck" off the raw damage
+            raise ValueError(f"smac: every attacking unit type of {race} needs damage > 0")
         fewest = int(math.ceil(float(np.max(t["speed"])) * STEP_SECONDS / float(np.min(t["radius"]))))
         if substeps is None:
             substeps = fewest
@@ -239,7 +250,11 @@ class StarCraftLike(MultiAgentEnv):
     # ---- geometry -----------------------------------------------------------------------------
     def _geometry(self, state: SMACState):
         """Centre distances ``[U, U]`` and edge distances ``[U, U]``."""
-        d = jnp.sqrt(jnp.sum(jnp.square(state.pos[:, None, :] - state.pos[None]), -1) + 1e-12)
+        # per coordinate, not as a sum over a length-2 axis: elementwise only, which fuses into one
+        # loop under vmap (the axis sum went to a library kernel, the costliest op of a step on CPU)
+        x, y = state.pos[:, 0], state.pos[:, 1]
+        dx, dy = x[:, None] - x[None], y[:, None] - y[None]
+        d = jnp.sqrt(dx * dx + dy * dy + 1e-12)
         r = self.of("radius", state)
         return d, d - r[:, None] - r[None, :]
 
@@ -361,16 +376,15 @@ class StarCraftLike(MultiAgentEnv):
         alive = state.hp > 0
         pick = jnp.arange(n_all)[None] == t[:, None]                                             # [S, V] one-hot
         primary = fire[:, None] & pick
-        team = jnp.asarray(self.team)
-        # rows of the targets (one-hot products instead of gathers: cheaper under vmap on CPU)
-        target_edge = pick.astype(jnp.float32) @ edge                                            # [S, V]
-        same_team = (pick.astype(jnp.float32) @ (team[:, None] == team[None]).astype(jnp.float32)) > 0.5
+        target_edge = jnp.take(edge, t, axis=0)                                                   # [S, V] target's row
+        same_team = (t >= self.n_units)[:, None] == (jnp.arange(n_all) >= self.n_units)[None]     # v on t's team
         splash_zone = (target_edge <= U.SPLASH_RADIUS) & same_team & alive[None]
         splash = (fire & self.of("splash", state))[:, None] & splash_zone & ~primary
         struck = primary | splash
         raw = self.of("damage", state)[:, None] + self.t["bonus_table"][state.utype[:, None], state.utype[None]]
         hits = jnp.where(struck, self.of("hits", state)[:, None], 0).astype(jnp.float32)          # [S, V]
-        before = jnp.cumsum(raw * hits, axis=0) - raw * hits      # raw damage of earlier shooters on v
+        dealt = raw * hits
+        before = _exclusive_cumsum(dealt)      # raw damage of earlier shooters on v
         armour = self.of("armour", state)[None]
         hp_loss = jnp.zeros((n_all,), jnp.float32)
         for k in range(int(np.max(np.asarray(self.t["hits"])))):   # each shooter's k-th hit
@@ -379,8 +393,9 @@ class StarCraftLike(MultiAgentEnv):
             through = raw - absorbed
             dmg = jnp.where(through > 0, jnp.maximum(through - armour, U.MIN_DAMAGE), 0.0)
             hp_loss = hp_loss + jnp.sum(jnp.where(landed, dmg, 0.0), axis=0)
-        shield_loss = jnp.minimum(state.shield, jnp.sum(raw * hits, axis=0))
-        return shield_loss, hp_loss, jnp.any(struck, axis=0)
+        total = jnp.sum(dealt, axis=0)
+        # every shooter deals raw damage > 0 (checked at construction), so "struck" = "took raw damage"
+        return jnp.minimum(state.shield, total), hp_loss, total > 0
 
     def _substep(self, state: SMACState, target: jax.Array, move: jax.Array, geo=None):
         """One sub-step with orders ``target [U]`` / ``move [U, 2]`` (``geo``: the state's
@@ -394,7 +409,8 @@ class StarCraftLike(MultiAgentEnv):
         pickf = pick.astype(jnp.float32)
         heal_ok = jnp.any(pick & self._heal_target_ok(state), axis=1)
         valid = (target >= 0) & alive & jnp.any(pick & alive[None], axis=1) & jnp.where(healer, heal_ok, True)
-        gap = jnp.sum(jnp.where(pick, edge, 0.0), axis=1)
+        # the target's entries by gathers (cheaper than one-hot products or masked sums under vmap on CPU)
+        gap = jnp.take_along_axis(edge, t[:, None], axis=1)[:, 0]
         rng = self.of("range", state)
         in_range = valid & (gap <= rng + U.RANGE_SLACK)
         cooldown = jnp.maximum(state.cooldown - dt, 0.0)
@@ -404,7 +420,7 @@ class StarCraftLike(MultiAgentEnv):
         max_hp = self.of("hp", state)
         heal_by = jnp.where(in_range & healer,
                             jnp.minimum(jnp.minimum(U.HEAL_RATE * dt, state.energy / U.ENERGY_PER_HP),
-                                        pickf @ (max_hp - state.hp)), 0.0)
+                                        jnp.take(max_hp - state.hp, t)), 0.0)
         heal_in = heal_by @ pickf
         hp_after = state.hp - hp_loss
         died = alive & (hp_after <= 0.0)
@@ -416,8 +432,8 @@ class StarCraftLike(MultiAgentEnv):
         kills = jnp.sum(enemy & died)
         # movement: chase a valid target out of range, else the move order; holders and the dead stay
         chase_step = jnp.minimum(self.of("speed", state) * dt, jnp.maximum(gap - rng, 0.0))
-        toward = pickf @ state.pos - state.pos
-        chase = toward / jnp.maximum(jnp.sum(jnp.where(pick, d, 0.0), axis=1), 1e-6)[:, None] * chase_step[:, None]
+        toward = jnp.take(state.pos, t, axis=0) - state.pos
+        chase = toward / jnp.maximum(jnp.take_along_axis(d, t[:, None], axis=1), 1e-6) * chase_step[:, None]
         disp = jnp.where((valid & ~in_range)[:, None], chase, jnp.where((target >= 0)[:, None], 0.0, move))
         moving = (hp > 0) & ~in_range
         pos = jnp.clip(state.pos + jnp.where(moving[:, None], disp, 0.0), 0.0, MAP_SIZE)
