@@ -194,6 +194,67 @@ def avail_actions(race, pos, hp, energy, utype, n_units, n_enemies) -> np.ndarra
     return out
 
 
+def _unit_features(ty, u, hp, shield, cooldown, energy):
+    """hp and shield as fractions of their maxima (shield 0 for a type without), cooldown as a
+    fraction of the weapon's (a medivac: energy / 200), the race's type one-hot."""
+    t = ty[u]
+    return (hp[u] / t.hp, shield[u] / t.shield if t.shield > 0 else 0.0,
+            energy[u] / U.ENERGY_MAX if t.healer else cooldown[u] / t.cooldown)
+
+
+def observe(race, pos, hp, shield, cooldown, energy, utype, n_units, n_enemies) -> np.ndarray:
+    """``[N, obs_dim]`` observations (the docstring's Observation paragraph), one loop per entry."""
+    n_all = n_units + n_enemies
+    ty = unit_types(race, utype)
+    avail = avail_actions(race, pos, hp, energy, utype, n_units, n_enemies)
+    onehot = lambda u: [1.0 if int(utype[u]) == k else 0.0 for k in range(3)]
+    out = []
+    for i in range(n_units):
+        row = []
+        if hp[i] <= 0:
+            out.append(np.zeros(10 + 10 * n_enemies + 9 * (n_units - 1)))
+            continue
+        f = lambda u: _unit_features(ty, u, hp, shield, cooldown, energy)
+        row += [*f(i), *onehot(i), *[float(a) for a in avail[i, FIRST_MOVE:FIRST_TARGET]]]
+        sight = ty[i].sight
+
+        def seen(u, with_attackable):
+            dist = centre_dist(pos, i, u)
+            if not (hp[u] > 0 and dist <= sight):
+                return [0.0] * (10 if with_attackable else 9)
+            h, sh, _ = f(u)
+            head = [1.0]
+            if with_attackable:
+                head.append(float(avail[i, FIRST_TARGET + u - n_units] and not ty[i].healer))
+            return head + [dist / sight, (float(pos[u][0]) - float(pos[i][0])) / sight,
+                           (float(pos[u][1]) - float(pos[i][1])) / sight, h, sh, *onehot(u)]
+
+        for j in range(n_enemies):
+            row += seen(n_units + j, True)
+        for j in range(n_units):
+            if j != i:
+                row += seen(j, False)
+        out.append(np.array(row))
+    return np.array(out)
+
+
+def global_state(race, pos, hp, shield, cooldown, energy, utype, n_units, n_enemies, last_action, step,
+                 max_steps) -> np.ndarray:
+    """The critic's input: per unit (allies, then enemies) x / 32, y / 32, hp, shield, cooldown
+    fractions, type one-hot, alive; every ally's last action one-hot; the fraction of the episode left."""
+    ty = unit_types(race, utype)
+    n_actions = FIRST_TARGET + max(n_units, n_enemies)
+    out = []
+    for u in range(n_units + n_enemies):
+        out += [float(pos[u][0]) / MAP_SIZE, float(pos[u][1]) / MAP_SIZE,
+                *_unit_features(ty, u, hp, shield, cooldown, energy),
+                *[1.0 if int(utype[u]) == k else 0.0 for k in range(3)], float(hp[u] > 0)]
+    for i in range(n_units):
+        out += [1.0 if int(last_action[i]) == a else 0.0 for a in range(n_actions)]
+    out.append(1.0 - step / max_steps)
+    return np.array(out)
+
+
 def orders_from_actions(race, pos, hp, energy, utype, n_units, n_enemies, actions, dt):
     """Agents' actions -> (executed actions [N], target [U], move [U, 2]); illegal = stop, dead = no-op."""
     ty = unit_types(race, utype)

@@ -1,4 +1,5 @@
-"""StarCraft-like combat rules (envs/smac/env.py, module docstring) against the numpy reference in
+"""StarCraft-like combat rules, observations and critic state (envs/smac/env.py, module docstring)
+against the numpy reference in
 tests/smac_reference.py, on hand-built situations.
 
 Every situation runs the JAX ``_substep`` / ``avail_actions`` / ``step`` and the reference and
@@ -634,3 +635,29 @@ def test_start_ranks_are_a_permutation_even_with_ties():
     u = jnp.array([0.5, 0.5, 0.1, 0.5, 0.9], jnp.float32)
     np.testing.assert_array_equal(np.asarray(StarCraftLike._ranks(u)), [1, 2, 0, 3, 4])
     np.testing.assert_array_equal(np.sort(np.asarray(StarCraftLike._ranks(jnp.zeros(4)))), np.arange(4))
+
+
+@pytest.mark.parametrize("env", [P5, T5, P, T], ids=["protoss", "terran", "protoss_2v5", "terran_3v2"])
+def test_observations_and_global_state_match_the_reference(env):
+    """The observation of every agent and the critic's state, entry by entry, against the numpy
+    reference written from the docstring, on states along a random legal rollout (some units dead,
+    shields down, medivacs with spent energy)."""
+    rng = np.random.default_rng(2)
+    _, s = jitted(env, "reset")(jax.random.PRNGKey(11))
+    checked = dead_seen = 0
+    for t in range(60):
+        st = {k: np.asarray(getattr(s, k)) for k in ("pos", "hp", "shield", "cooldown", "energy", "utype")}
+        args = (env.race, st["pos"], st["hp"], st["shield"], st["cooldown"], st["energy"], st["utype"],
+                env.n_units, env.n_enemies)
+        np.testing.assert_allclose(np.asarray(jitted(env, "observe")(s)), R.observe(*args), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(jitted(env, "global_state")(s)),
+                                   R.global_state(*args, np.asarray(s.last_action), int(s.step), env.max_steps),
+                                   rtol=1e-5, atol=1e-5)
+        checked += 1
+        dead_seen += int(np.any(st["hp"] <= 0))
+        avail = np.asarray(jitted(env, "avail_actions")(s))
+        actions = jnp.asarray([rng.choice(np.flatnonzero(row)) for row in avail], jnp.int32)
+        _, s, _, term, _, _ = jitted(env, "step")(jax.random.PRNGKey(t), s, actions)
+        if bool(term[0]):
+            _, s = jitted(env, "reset")(jax.random.PRNGKey(100 + t))
+    assert checked == 60 and dead_seen > 5
