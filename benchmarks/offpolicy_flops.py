@@ -63,8 +63,8 @@ def main(argv: Optional[List[str]] = None) -> dict:
     print(f"MATD3, spread v2, HARL's MPE settings (batch {f['batch']}, hidden {list(f['hidden'])}): "
           f"critic update {f['critic_update'] / 1e9:.3f} GFLOP, actor update (all agents) "
           f"{f['actor_update'] / 1e9:.3f} GFLOP")
-    print(f"per iteration ({f['steps_per_iteration']} env steps: {f['groups']} x ({f['policy_freq']} critic + 1 actor)): "
-          f"{f['per_iteration'] / 1e9:.2f} GFLOP")
+    print(f"per iteration ({f['steps_per_iteration']} env steps: {f['groups']} x ({f['policy_freq']} critic + "
+          f"1 actor)): {f['per_iteration'] / 1e9:.2f} GFLOP")
     print(f"{args.steps:.3g} steps x {args.seeds} seeds: {total / 1e12:.1f} TFLOP; in {args.minutes:g} min: "
           f"{need / 1e9:.0f} GFLOP/s sustained")
     return {**f, "total": total, "needed_flops_per_s": need}

@@ -196,7 +196,8 @@ class StarCraftLike(MultiAgentEnv):
         permutation of ``0..k-1``; a uniformly random one when ``u`` is uniform noise): pairwise
         comparisons instead of a sort."""
         k = u.shape[0]
-        before = (u[None, :] < u[:, None]) | ((u[None, :] == u[:, None]) & (np.arange(k)[None, :] < np.arange(k)[:, None]))
+        earlier = np.arange(k)[None, :] < np.arange(k)[:, None]
+        before = (u[None, :] < u[:, None]) | ((u[None, :] == u[:, None]) & earlier)
         return jnp.sum(before, axis=1).astype(jnp.int32)
 
     def _positions(self, u: dict) -> jax.Array:
