@@ -195,8 +195,8 @@ def avail_actions(race, pos, hp, energy, utype, n_units, n_enemies) -> np.ndarra
 
 
 def _unit_features(ty, u, hp, shield, cooldown, energy):
-    """hp and shield as fractions of their maxima (shield 0 for a type without), cooldown as a
-    fraction of the weapon's (a medivac: energy / 200), the race's type one-hot."""
+    """hp and shield as fractions of their maxima (shield 0 for a type without) and the cooldown as
+    a fraction of the weapon's (a medivac: energy / 200)."""
     t = ty[u]
     return (hp[u] / t.hp, shield[u] / t.shield if t.shield > 0 else 0.0,
             energy[u] / U.ENERGY_MAX if t.healer else cooldown[u] / t.cooldown)
