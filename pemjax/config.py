@@ -24,7 +24,7 @@ CONFIG_DIR = Path(__file__).parent / "configs"
 #: float hyperparameters that change neither shapes nor control flow: ``sweep`` may trace them
 SWEEPABLE = ("clip", "entropy_coef", "gamma", "gae_lambda", "actor_lr", "critic_lr", "adam_eps", "max_grad_norm",
              "huber_delta", "value_loss_coef", "kl_threshold", "backtrack_coeff", "accept_ratio", "cg_damping",
-             "polyak", "expl_noise", "policy_noise", "noise_clip", "alpha_lr", "epsilon_finish",
+             "polyak", "td_huber_delta", "expl_noise", "policy_noise", "noise_clip", "alpha_lr", "epsilon_finish",
              "pem.beta", "pem.beta0", "pem.coef")
 
 ACTIVATIONS = ("relu", "tanh")
@@ -124,6 +124,9 @@ class Config:
     hypernet_hidden: int = 64
     #: QMIX: scale of the initial kernels of the hypernetworks' weight outputs (1 = flax's default)
     mixer_init_scale: float = 1.0
+    #: DDQN / QMIX: Huber TD loss, quadratic within this TD error and linear beyond (0 = the squared
+    #: TD error, the default)
+    td_huber_delta: float = 0.0
     huber_delta: float = 10.0
     use_huber: bool = True
     value_clip: bool = True
@@ -458,6 +461,8 @@ def _validate_offpolicy(cfg: Config, env) -> None:
     for key in ("expl_noise", "policy_noise", "noise_clip"):
         if not (getattr(cfg, key) >= 0 and math.isfinite(getattr(cfg, key))):
             _fail(key, getattr(cfg, key), "must be a finite number >= 0")
+    if not (cfg.td_huber_delta >= 0 and math.isfinite(cfg.td_huber_delta)):
+        _fail("td_huber_delta", cfg.td_huber_delta, "must be a finite number >= 0 (0 = squared TD error)")
     for key in ("alpha", "alpha_lr", "mixer_init_scale"):
         if not (getattr(cfg, key) > 0 and math.isfinite(getattr(cfg, key))):
             _fail(key, getattr(cfg, key), "must be a finite number > 0")

@@ -189,15 +189,23 @@ def test_sac_critic_target_matches_numpy_and_temperature_moves_the_right_way():
 
 
 # ---- DDQN / QMIX --------------------------------------------------------------------------------------
-def test_double_q_target_matches_numpy():
-    cfg, fam = _family("ddqn", share_q_params=False)
+def _np_td_loss(err, delta):
+    """The squared TD error, or Huber's (quadratic within delta, 2 delta |e| - delta^2 beyond)."""
+    if delta <= 0:
+        return err ** 2
+    return np.where(np.abs(err) <= delta, err ** 2, 2 * delta * np.abs(err) - delta ** 2)
+
+
+@pytest.mark.parametrize("delta", [0.0, 0.5])
+def test_double_q_target_matches_numpy(delta):
+    cfg, fam = _family("ddqn", share_q_params=False, td_huber_delta=delta)
     q = fam.learner
     ls = q.init(jax.random.PRNGKey(0))
     ls = {**ls, "target": jax.tree_util.tree_map(lambda v: v * 0.7, ls["params"])}
     batch = _batch(fam, jax.random.PRNGKey(1))
     _, met = jax.jit(q.update)(jax.random.PRNGKey(2), ls, jax.tree_util.tree_map(lambda v: v[None], batch))
     b, n = batch["obs"].shape[:2]
-    loss = 0.0
+    loss, errs = 0.0, []
     for i in range(n):
         online = _np_mlp(_take(ls["params"]["q"], i), np.asarray(batch["next_obs"])[:, i])
         target = _np_mlp(_take(ls["target"]["q"], i), np.asarray(batch["next_obs"])[:, i])
@@ -205,8 +213,21 @@ def test_double_q_target_matches_numpy():
         y = np.asarray(batch["reward"]) + cfg.gamma * (1 - np.asarray(batch["terminated"])) * target[np.arange(b), a_star]
         q_sa = _np_mlp(_take(ls["params"]["q"], i), np.asarray(batch["obs"])[:, i])[np.arange(b),
                                                                                       np.asarray(batch["action"])[:, i]]
-        loss += np.mean((q_sa - y) ** 2) / n                      # ...the target net values it
+        loss += np.mean(_np_td_loss(q_sa - y, delta)) / n         # ...the target net values it
+        errs.append(np.abs(q_sa - y))
+    if delta > 0:   # both of Huber's pieces are exercised
+        assert np.any(np.concatenate(errs) < delta) and np.any(np.concatenate(errs) > delta)
     assert float(met["q_loss"]) == pytest.approx(loss, rel=1e-4)
+
+
+def test_huber_td_loss_is_the_squared_error_within_delta_and_linear_beyond():
+    from pemjax.algorithms.qlearning import td_loss
+    err = jnp.linspace(-5.0, 5.0, 101)
+    np.testing.assert_allclose(np.asarray(td_loss(err, 0.0)), np.asarray(err) ** 2, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(td_loss(err, 2.0)), _np_td_loss(np.asarray(err), 2.0), rtol=1e-5, atol=1e-6)
+    # the gradient is bounded by 2 delta (the point of it: a large TD error cannot blow up a step)
+    g = jax.vmap(jax.grad(lambda e: td_loss(e, 2.0)))(err)
+    assert float(jnp.max(jnp.abs(g))) == pytest.approx(4.0) and abs(float(g[50])) < 1e-5
 
 
 def test_qmix_is_monotonic_and_reduces_to_vdn_with_unit_weights():
@@ -405,6 +426,7 @@ def test_nan_guard_stops_an_off_policy_run_with_the_last_good_checkpoint(tmp_pat
     ({"algo": "ddqn", "env_kwargs": {"continuous": False}, "epsilon_finish": 1.5}, "[0, 1]"),
     ({"algo": "matd3", "pem": {"mode": "scalar"}}, "no PEM variant"),
     ({"algo": "qmix", "env_kwargs": {"continuous": False}, "mixer_init_scale": 0.0}, "mixer_init_scale"),
+    ({"algo": "qmix", "env_kwargs": {"continuous": False}, "td_huber_delta": -1.0}, "td_huber_delta"),
 ])
 def test_bad_off_policy_configs_are_one_line_errors(over, needle):
     algo = over.pop("algo")

@@ -10,6 +10,10 @@ actions of heterogeneous agents) and, for environments that have them, the per-s
   in every ``Q_i`` (``pemjax.networks.QMixer``); ``y = r + gamma (1 - terminated) Q'_tot(s',
   [Q'_i(o'_i, argmax_a Q_i(o'_i, a))]_i)``; loss ``mse(Q_tot, y)``. The mixer has a target too.
 
+With ``td_huber_delta`` = d > 0 the squared TD error ``e^2`` becomes Huber's: ``e^2`` for ``|e| <= d``,
+``2 d |e| - d^2`` beyond (twice optax's ``huber_loss``, so that it equals the squared error where the
+two agree); 0 (the default) keeps the squared error.
+
 Gradients are clipped to ``max_grad_norm`` before Adam (``actor_lr`` is the Q networks' rate).
 """
 from __future__ import annotations
@@ -23,6 +27,14 @@ import optax
 from pemjax import distributions as D
 from pemjax.algorithms.agent_nets import AgentMLP, polyak
 from pemjax.networks import PlainMLP, QMixer
+
+
+def td_loss(err, delta):
+    """``err^2`` where ``delta <= 0``, else Huber's ``err^2`` / ``2 delta |err| - delta^2`` (quadratic
+    within ``delta``, linear beyond; a select, so ``delta`` may be traced, as in a sweep)."""
+    delta = jnp.asarray(delta, err.dtype)
+    safe = jnp.where(delta > 0, delta, 1.0)
+    return jnp.where(delta > 0, 2.0 * optax.huber_loss(err, delta=safe), jnp.square(err))
 
 
 class QLearning:
@@ -94,7 +106,7 @@ class QLearning:
             q = self._chosen(self.q_net.apply_all(params["q"], batch["obs"]), batch["action"])   # [B, N]
             if self.mix:
                 q = self.mixer.apply(params["mixer"], q, batch["gs"])
-            return jnp.mean(jnp.square(q - y))
+            return jnp.mean(td_loss(q - y, cfg.td_huber_delta))
 
         l, g = jax.value_and_grad(loss)(ls["params"])
         updates, opt = self.tx.update(g, ls["opt"], ls["params"])
