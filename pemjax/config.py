@@ -24,7 +24,8 @@ CONFIG_DIR = Path(__file__).parent / "configs"
 #: float hyperparameters that change neither shapes nor control flow: ``sweep`` may trace them
 SWEEPABLE = ("clip", "entropy_coef", "gamma", "gae_lambda", "actor_lr", "critic_lr", "adam_eps", "max_grad_norm",
              "huber_delta", "value_loss_coef", "kl_threshold", "backtrack_coeff", "accept_ratio", "cg_damping",
-             "polyak", "td_huber_delta", "expl_noise", "policy_noise", "noise_clip", "alpha_lr", "epsilon_finish",
+             "polyak", "reward_scale", "td_huber_delta",
+             "expl_noise", "policy_noise", "noise_clip", "alpha_lr", "epsilon_finish",
              "pem.beta", "pem.beta0", "pem.coef")
 
 ACTIVATIONS = ("relu", "tanh")
@@ -103,6 +104,9 @@ class Config:
     train_interval: int = 50
     update_per_train: int = 1
     polyak: float = 0.005
+    #: off-policy: the team reward is multiplied by this before it goes into the replay buffer, so
+    #: the learners' values and targets are on this scale (returns are reported unscaled); 1 = as is
+    reward_scale: float = 1.0
     #: TD3: exploration noise, target-policy smoothing noise and its clip (all x half the action
     #: range), actor update every policy_freq critic updates; HATD3's agent order fixed or random
     expl_noise: float = 0.1
@@ -463,7 +467,7 @@ def _validate_offpolicy(cfg: Config, env) -> None:
             _fail(key, getattr(cfg, key), "must be a finite number >= 0")
     if not (cfg.td_huber_delta >= 0 and math.isfinite(cfg.td_huber_delta)):
         _fail("td_huber_delta", cfg.td_huber_delta, "must be a finite number >= 0 (0 = squared TD error)")
-    for key in ("alpha", "alpha_lr", "mixer_init_scale"):
+    for key in ("alpha", "alpha_lr", "mixer_init_scale", "reward_scale"):
         if not (getattr(cfg, key) > 0 and math.isfinite(getattr(cfg, key))):
             _fail(key, getattr(cfg, key), "must be a finite number > 0")
 

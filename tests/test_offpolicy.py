@@ -303,6 +303,22 @@ def test_buffer_wraps_around_and_samples_only_filled_slots():
     assert got == {21.0, 22.0, 30.0, 31.0, 32.0, 40.0, 41.0, 42.0}   # the newest 8 of 15: the oldest were overwritten
 
 
+def test_reward_scale_multiplies_only_the_stored_team_reward():
+    """During warm-up (random actions) a run with reward_scale 0.25 stores exactly a quarter of the
+    default run's team rewards, and everything else the same."""
+    out = {}
+    for scale in (1.0, 0.25):
+        _, fam = _family("qmix", reward_scale=scale)
+        st, _ = jax.jit(fam.iteration)(fam.init(jax.random.PRNGKey(3)))
+        out[scale] = jax.device_get(st.buffer.experience)
+    r1, r4 = out[1.0]["reward"], out[0.25]["reward"]
+    assert np.any(r1 != 0)
+    np.testing.assert_array_equal(r4, 0.25 * r1)
+    for k in out[1.0]:
+        if k != "reward":
+            np.testing.assert_array_equal(out[0.25][k], out[1.0][k], err_msg=k)
+
+
 # ---- through the engine ----------------------------------------------------------------------------
 @pytest.mark.parametrize("algo", ["matd3", "hatd3", "masac", "ddqn", "qmix"])
 def test_every_off_policy_algorithm_trains_deterministically(algo):
@@ -427,6 +443,7 @@ def test_nan_guard_stops_an_off_policy_run_with_the_last_good_checkpoint(tmp_pat
     ({"algo": "matd3", "pem": {"mode": "scalar"}}, "no PEM variant"),
     ({"algo": "qmix", "env_kwargs": {"continuous": False}, "mixer_init_scale": 0.0}, "mixer_init_scale"),
     ({"algo": "qmix", "env_kwargs": {"continuous": False}, "td_huber_delta": -1.0}, "td_huber_delta"),
+    ({"algo": "matd3", "reward_scale": 0.0}, "reward_scale"),
 ])
 def test_bad_off_policy_configs_are_one_line_errors(over, needle):
     algo = over.pop("algo")

@@ -14,8 +14,9 @@ One iteration, HARL's off-policy loop:
    filled part of the buffer.
 
 The team reward stored is ``cfg.reward_reduce`` over the agents' rewards (the MPE configs use the
-sum, as HARL's MPE wrapper does). The buffer is part of the checkpointed state: bitwise resume
-includes it, and its memory (``buffer_size`` transitions per run) is checked before anything runs.
+sum, as HARL's MPE wrapper does) times ``cfg.reward_scale`` (1 by default). The buffer is part of
+the checkpointed state: bitwise resume includes it, and its memory (``buffer_size`` transitions per
+run) is checked before anything runs.
 """
 from __future__ import annotations
 
@@ -104,7 +105,8 @@ class OffPolicy:
             gs = global_state(env_state)
             next_obs, env_state, reward, term, trunc, info = step_env(jax.random.split(k_env, cfg.num_envs),
                                                                        env_state, action)
-            tr = {"obs": obs, "gs": gs, "action": action, "reward": team_reward(reward, cfg.reward_reduce),
+            tr = {"obs": obs, "gs": gs, "action": action,
+                  "reward": team_reward(reward, cfg.reward_reduce) * cfg.reward_scale,
                   "terminated": jnp.any(term, axis=-1).astype(jnp.float32),
                   "next_obs": info["final_obs"], "next_gs": info["final_global_state"]}
             if self.dynamic_avail:
