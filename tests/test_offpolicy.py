@@ -319,6 +319,23 @@ def test_reward_scale_multiplies_only_the_stored_team_reward():
             np.testing.assert_array_equal(out[0.25][k], out[1.0][k], err_msg=k)
 
 
+def test_bootstrap_truncated_false_stores_the_time_limit_as_terminal():
+    """spread never terminates and truncates at step 25: by default no stored transition is terminal;
+    with bootstrap_truncated = false exactly the 25th step of every environment is."""
+    flags = {}
+    for boot in (True, False):
+        _, fam = _family("qmix", bootstrap_truncated=boot)
+        st = fam.init(jax.random.PRNGKey(4))
+        it = jax.jit(fam.iteration)
+        for _ in range(3):                                          # 3 x 10 steps of 4 envs
+            st, _ = it(st)
+        flags[boot] = np.asarray(st.buffer.experience["terminated"])[0, :120].reshape(30, 4)
+    assert not flags[True].any()
+    expect = np.zeros((30, 4))
+    expect[24] = 1.0
+    np.testing.assert_array_equal(flags[False], expect)
+
+
 # ---- through the engine ----------------------------------------------------------------------------
 @pytest.mark.parametrize("algo", ["matd3", "hatd3", "masac", "ddqn", "qmix"])
 def test_every_off_policy_algorithm_trains_deterministically(algo):

@@ -7,7 +7,8 @@ One iteration, HARL's off-policy loop:
    until the run has taken ``warmup_steps`` environment steps, then the learner's exploring
    policy (TD3: Gaussian noise; SAC: sampling; Q-learning: epsilon-greedy); every transition
    ``(o, s, a, r, terminated, o', s')`` goes into the buffer, ``o'`` / ``s'`` being the state the step
-   reached before any auto-reset (truncated episodes bootstrap from it, terminated ones do not);
+   reached before any auto-reset (truncated episodes bootstrap from it, terminated ones do not;
+   ``bootstrap_truncated = false`` stores truncations as terminal too);
 2. once the run had taken ``warmup_steps`` steps before this iteration, ``update_per_train x train_interval`` updates (HARL's count: on average
    ``update_per_train`` per vectorised step) in groups of ``policy_freq`` (TD3's delayed actor;
    1 otherwise), each on batches of ``replay_batch_size`` transitions sampled uniformly from the
@@ -83,6 +84,14 @@ class OffPolicy:
         return OffPolicyState(learner=self.learner.init(k_learn), buffer=self.buffer.init(self.transition_like()),
                               env_state=env_state, obs=obs, key=key, iteration=jnp.zeros((), jnp.int32))
 
+    def _ends(self, term, trunc):
+        """The stored ``terminated`` flag: the episode ended without a bootstrap (by termination, or
+        also by truncation when ``bootstrap_truncated`` is off)."""
+        end = jnp.any(term, axis=-1)
+        if not self.cfg.bootstrap_truncated:
+            end = jnp.logical_or(end, jnp.any(trunc, axis=-1))
+        return end.astype(jnp.float32)
+
     def _avail(self, env_state):
         return jax.vmap(self.env.avail_actions)(env_state) if self.dynamic_avail else None
 
@@ -107,7 +116,7 @@ class OffPolicy:
                                                                        env_state, action)
             tr = {"obs": obs, "gs": gs, "action": action,
                   "reward": team_reward(reward, cfg.reward_reduce) * cfg.reward_scale,
-                  "terminated": jnp.any(term, axis=-1).astype(jnp.float32),
+                  "terminated": self._ends(term, trunc),
                   "next_obs": info["final_obs"], "next_gs": info["final_global_state"]}
             if self.dynamic_avail:
                 tr["next_avail"] = info["final_avail"]
