@@ -466,11 +466,9 @@ def _validate_offpolicy(cfg: Config, env) -> None:
     for key in ("polyak", "epsilon_start", "epsilon_finish"):
         if not 0 <= getattr(cfg, key) <= 1:
             _fail(key, getattr(cfg, key), "must lie in [0, 1]")
-    for key in ("expl_noise", "policy_noise", "noise_clip"):
+    for key in ("expl_noise", "policy_noise", "noise_clip", "td_huber_delta"):
         if not (getattr(cfg, key) >= 0 and math.isfinite(getattr(cfg, key))):
             _fail(key, getattr(cfg, key), "must be a finite number >= 0")
-    if not (cfg.td_huber_delta >= 0 and math.isfinite(cfg.td_huber_delta)):
-        _fail("td_huber_delta", cfg.td_huber_delta, "must be a finite number >= 0 (0 = squared TD error)")
     for key in ("alpha", "alpha_lr", "mixer_init_scale", "reward_scale"):
         if not (getattr(cfg, key) > 0 and math.isfinite(getattr(cfg, key))):
             _fail(key, getattr(cfg, key), "must be a finite number > 0")

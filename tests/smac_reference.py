@@ -202,12 +202,16 @@ def _unit_features(ty, u, hp, shield, cooldown, energy):
             energy[u] / U.ENERGY_MAX if t.healer else cooldown[u] / t.cooldown)
 
 
+def _onehot_type(utype, u):
+    return [1.0 if int(utype[u]) == k else 0.0 for k in range(3)]
+
+
 def observe(race, pos, hp, shield, cooldown, energy, utype, n_units, n_enemies) -> np.ndarray:
     """``[N, obs_dim]`` observations (the docstring's Observation paragraph), one loop per entry."""
     n_all = n_units + n_enemies
     ty = unit_types(race, utype)
     avail = avail_actions(race, pos, hp, energy, utype, n_units, n_enemies)
-    onehot = lambda u: [1.0 if int(utype[u]) == k else 0.0 for k in range(3)]
+    onehot = lambda u: _onehot_type(utype, u)
     out = []
     for i in range(n_units):
         row = []
@@ -248,7 +252,7 @@ def global_state(race, pos, hp, shield, cooldown, energy, utype, n_units, n_enem
     for u in range(n_units + n_enemies):
         out += [float(pos[u][0]) / MAP_SIZE, float(pos[u][1]) / MAP_SIZE,
                 *_unit_features(ty, u, hp, shield, cooldown, energy),
-                *[1.0 if int(utype[u]) == k else 0.0 for k in range(3)], float(hp[u] > 0)]
+                *_onehot_type(utype, u), float(hp[u] > 0)]
     for i in range(n_units):
         out += [1.0 if int(last_action[i]) == a else 0.0 for a in range(n_actions)]
     out.append(1.0 - step / max_steps)
