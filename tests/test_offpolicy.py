@@ -303,37 +303,29 @@ def test_buffer_wraps_around_and_samples_only_filled_slots():
     assert got == {21.0, 22.0, 30.0, 31.0, 32.0, 40.0, 41.0, 42.0}   # the newest 8 of 15: the oldest were overwritten
 
 
-def test_reward_scale_multiplies_only_the_stored_team_reward():
-    """During warm-up (random actions) a run with reward_scale 0.25 stores exactly a quarter of the
-    default run's team rewards, and everything else the same."""
+def test_reward_scale_and_bootstrap_truncated_change_only_the_stored_reward_and_terminal_flag():
+    """Random warm-up actions for 30 steps of 4 spread envs (which never terminate and truncate at
+    step 25), default against reward_scale 0.25 with bootstrap_truncated = false (one compile each):
+    the second stores exactly a quarter of the team rewards, the 25th step of every env as terminal
+    (the default: none), and everything else the same."""
     out = {}
-    for scale in (1.0, 0.25):
-        _, fam = _family("qmix", reward_scale=scale)
-        st, _ = jax.jit(fam.iteration)(fam.init(jax.random.PRNGKey(3)))
-        out[scale] = jax.device_get(st.buffer.experience)
-    r1, r4 = out[1.0]["reward"], out[0.25]["reward"]
-    assert np.any(r1 != 0)
-    np.testing.assert_array_equal(r4, 0.25 * r1)
-    for k in out[1.0]:
-        if k != "reward":
-            np.testing.assert_array_equal(out[0.25][k], out[1.0][k], err_msg=k)
-
-
-def test_bootstrap_truncated_false_stores_the_time_limit_as_terminal():
-    """spread never terminates and truncates at step 25: by default no stored transition is terminal;
-    with bootstrap_truncated = false exactly the 25th step of every environment is."""
-    flags = {}
-    for boot in (True, False):
-        _, fam = _family("qmix", bootstrap_truncated=boot)
+    for over in ({}, {"reward_scale": 0.25, "bootstrap_truncated": False}):
+        _, fam = _family("qmix", warmup_steps=200, **over)
         st = fam.init(jax.random.PRNGKey(4))
         it = jax.jit(fam.iteration)
         for _ in range(3):                                          # 3 x 10 steps of 4 envs
             st, _ = it(st)
-        flags[boot] = np.asarray(st.buffer.experience["terminated"])[0, :120].reshape(30, 4)
-    assert not flags[True].any()
+        out[bool(over)] = {k: np.asarray(v)[0, :120] for k, v in jax.device_get(st.buffer.experience).items()}
+    base, changed = out[False], out[True]
+    assert np.any(base["reward"] != 0)
+    np.testing.assert_array_equal(changed["reward"], 0.25 * base["reward"])
+    assert not base["terminated"].any()
     expect = np.zeros((30, 4))
     expect[24] = 1.0
-    np.testing.assert_array_equal(flags[False], expect)
+    np.testing.assert_array_equal(changed["terminated"].reshape(30, 4), expect)
+    for k in base:
+        if k not in ("reward", "terminated"):
+            np.testing.assert_array_equal(changed[k], base[k], err_msg=k)
 
 
 # ---- through the engine ----------------------------------------------------------------------------
