@@ -24,7 +24,7 @@ CONFIG_DIR = Path(__file__).parent / "configs"
 #: float hyperparameters that change neither shapes nor control flow: ``sweep`` may trace them
 SWEEPABLE = ("clip", "entropy_coef", "gamma", "gae_lambda", "actor_lr", "critic_lr", "adam_eps", "max_grad_norm",
              "huber_delta", "value_loss_coef", "kl_threshold", "backtrack_coeff", "accept_ratio", "cg_damping",
-             "polyak", "reward_scale", "td_huber_delta",
+             "polyak", "reward_scale", "td_huber_delta", "q_adam_eps", "q_weight_decay",
              "expl_noise", "policy_noise", "noise_clip", "alpha_lr", "epsilon_finish",
              "pem.beta", "pem.beta0", "pem.coef")
 
@@ -135,6 +135,10 @@ class Config:
     #: DDQN / QMIX: Huber TD loss, quadratic within this TD error and linear beyond (0 = the squared
     #: TD error, the default)
     td_huber_delta: float = 0.0
+    #: DDQN / QMIX: the Q networks' (and mixer's) Adam epsilon (1e-8, optax's and PyTorch's default)
+    #: and decoupled weight decay (AdamW; 0 = plain Adam, the default)
+    q_adam_eps: float = 1e-8
+    q_weight_decay: float = 0.0
     huber_delta: float = 10.0
     use_huber: bool = True
     value_clip: bool = True
@@ -466,10 +470,10 @@ def _validate_offpolicy(cfg: Config, env) -> None:
     for key in ("polyak", "epsilon_start", "epsilon_finish"):
         if not 0 <= getattr(cfg, key) <= 1:
             _fail(key, getattr(cfg, key), "must lie in [0, 1]")
-    for key in ("expl_noise", "policy_noise", "noise_clip", "td_huber_delta"):
+    for key in ("expl_noise", "policy_noise", "noise_clip", "td_huber_delta", "q_weight_decay"):
         if not (getattr(cfg, key) >= 0 and math.isfinite(getattr(cfg, key))):
             _fail(key, getattr(cfg, key), "must be a finite number >= 0")
-    for key in ("alpha", "alpha_lr", "mixer_init_scale", "reward_scale"):
+    for key in ("alpha", "alpha_lr", "mixer_init_scale", "reward_scale", "q_adam_eps"):
         if not (getattr(cfg, key) > 0 and math.isfinite(getattr(cfg, key))):
             _fail(key, getattr(cfg, key), "must be a finite number > 0")
 

@@ -220,6 +220,29 @@ def test_double_q_target_matches_numpy(delta):
     assert float(met["q_loss"]) == pytest.approx(loss, rel=1e-4)
 
 
+def test_q_adam_eps_and_weight_decay_make_the_first_step_adamw_written_out():
+    """One DDQN update from a fresh optimiser state: Adam's bias-corrected moments are g and g^2
+    there, so the step is exactly ``-lr (g / (|g| + eps) + wd p)``; the gradient g comes from the
+    same update with the optimiser replaced by the identity (``p + g``)."""
+    big = {"max_grad_norm": 1e6, "share_q_params": False}           # no clipping: the step sees g itself
+    _, fam = _family("ddqn", **big)
+    ls = fam.learner.init(jax.random.PRNGKey(0))
+    batch = jax.tree_util.tree_map(lambda v: v[None], _batch(fam, jax.random.PRNGKey(1)))
+    fam.learner.tx = optax.identity()
+    plus_g, _ = fam.learner.update(None, {**ls, "opt": optax.identity().init(ls["params"])}, batch)
+    g = jax.tree_util.tree_map(lambda a, b: np.asarray(a, np.float64) - np.asarray(b, np.float64),
+                               plus_g["params"], ls["params"])
+    lr, eps, wd = 1e-2, 1e-3, 0.1
+    cfg, fam = _family("ddqn", actor_lr=lr, q_adam_eps=eps, q_weight_decay=wd, **big)
+    new, _ = jax.jit(fam.learner.update)(None, fam.learner.init(jax.random.PRNGKey(0)), batch)
+    expect = jax.tree_util.tree_map(lambda p, gg: np.asarray(p, np.float64) - lr * (gg / (np.abs(gg) + eps)
+                                                                                      + wd * np.asarray(p, np.float64)),
+                                    ls["params"], g)
+    assert any(np.any((np.abs(x) > 0) & (np.abs(x) < eps)) for x in jax.tree_util.tree_leaves(g))   # eps matters
+    for a, b in zip(jax.tree_util.tree_leaves(new["params"]), jax.tree_util.tree_leaves(expect)):
+        np.testing.assert_allclose(np.asarray(a), b, rtol=1e-4, atol=1e-6)
+
+
 def test_huber_td_loss_is_the_squared_error_within_delta_and_linear_beyond():
     from pemjax.algorithms.qlearning import td_loss
     err = jnp.linspace(-5.0, 5.0, 101)
@@ -453,6 +476,8 @@ def test_nan_guard_stops_an_off_policy_run_with_the_last_good_checkpoint(tmp_pat
     ({"algo": "qmix", "env_kwargs": {"continuous": False}, "mixer_init_scale": 0.0}, "mixer_init_scale"),
     ({"algo": "qmix", "env_kwargs": {"continuous": False}, "td_huber_delta": -1.0}, "td_huber_delta"),
     ({"algo": "matd3", "reward_scale": 0.0}, "reward_scale"),
+    ({"algo": "ddqn", "env_kwargs": {"continuous": False}, "q_adam_eps": 0.0}, "q_adam_eps"),
+    ({"algo": "qmix", "env_kwargs": {"continuous": False}, "q_weight_decay": -0.1}, "q_weight_decay"),
 ])
 def test_bad_off_policy_configs_are_one_line_errors(over, needle):
     algo = over.pop("algo")

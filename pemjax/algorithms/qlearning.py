@@ -14,7 +14,8 @@ With ``td_huber_delta`` = d > 0 the squared TD error ``e^2`` becomes Huber's: ``
 ``2 d |e| - d^2`` beyond (twice optax's ``huber_loss``, so that it equals the squared error where the
 two agree); 0 (the default) keeps the squared error.
 
-Gradients are clipped to ``max_grad_norm`` before Adam (``actor_lr`` is the Q networks' rate).
+Gradients are clipped to ``max_grad_norm`` before AdamW (``actor_lr`` is the Q networks' rate,
+``q_adam_eps`` its epsilon, ``q_weight_decay`` its decoupled weight decay; the default 0 is Adam).
 """
 from __future__ import annotations
 
@@ -49,7 +50,8 @@ class QLearning:
         self.mixer = (QMixer(self.n, embed=cfg.mixer_embed, hyper_hidden=cfg.hypernet_hidden,
                              init_scale=cfg.mixer_init_scale) if mix else None)
         self.gs_dim = env.global_state_dim
-        self.tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.actor_lr))
+        self.tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
+                              optax.adamw(cfg.actor_lr, eps=cfg.q_adam_eps, weight_decay=cfg.q_weight_decay))
 
     def init(self, key) -> Dict[str, Any]:
         k_q, k_m = jax.random.split(key)
