@@ -92,15 +92,40 @@ def make_configs(a: argparse.Namespace, config_for: Callable, fail: Callable[[st
         fail(str(e))
 
 
+def unfinished_run(cfg, runs_root: Path) -> Optional[Path]:
+    """The newest run directory under ``runs_root`` that trained exactly ``cfg`` (its ``config.json``
+    says so), stopped before the end (no ``summary.json``) and has a valid checkpoint to go on from;
+    None when there is none. A study cut short in the middle of a cell continues that run."""
+    from pemjax import checkpoint as ckpt
+
+    want = json.loads(cfg.to_json())
+    found = []
+    for run in Path(runs_root).glob("*/config.json"):
+        d = run.parent
+        try:
+            same = json.loads(run.read_text()) == want
+        except ValueError:
+            continue
+        if same and not (d / "summary.json").exists() and ckpt.latest(d / "checkpoints"):
+            found.append(d)
+    return max(found, key=lambda d: d.stat().st_mtime) if found else None
+
+
 def train_row(cfg, runs_root: Path, progress: bool, curve_key: str, extra_curves: tuple = ()) -> Dict[str, Any]:
     """One ``run_training`` call (all seeds at once) summarised: the final value of the eval metric
     ``curve_key`` (mean, 95% CI, per seed), its curve ``[seeds, evals]`` (and those of the eval
-    metrics ``extra_curves``) and the run's timing."""
+    metrics ``extra_curves``) and the run's timing. An unfinished run of the same config under
+    ``runs_root`` (``unfinished_run``) is resumed from its newest checkpoint instead of starting
+    over (bitwise the same result); ``wall_s`` is then this invocation's part and the row says
+    ``resumed_from_iteration``."""
     from pemjax.runner import run_training
     from pemjax.stats import mean_ci95
 
+    resume = unfinished_run(cfg, runs_root)
+    if resume is not None:
+        print(f"   resuming the unfinished run {resume}", flush=True)
     t0 = time.perf_counter()
-    res = run_training(cfg, out_root=runs_root, progress=progress, plot=True)
+    res = run_training(cfg, out_root=runs_root, progress=progress, plot=True, resume=resume)
     wall = time.perf_counter() - t0
     s, ev = res["summary"], res["output"]["eval"]
     curve = np.asarray(ev[curve_key])  # [seeds, evals]
@@ -108,7 +133,7 @@ def train_row(cfg, runs_root: Path, progress: bool, curve_key: str, extra_curves
     return {"env": cfg.env, "algo": cfg.algo, "seeds": cfg.seeds, "steps_per_seed": s["total_steps"],
             "final_mean": float(mean), "final_ci95": float(ci), "final_per_seed": [float(v) for v in curve[:, -1]],
             "wall_s": wall, "compile_s": s["compile_time_s"], "steps_per_second": s["steps_per_second"],
-            "run_dir": str(res["run_dir"]),
+            "resumed_from_iteration": s["resumed_from_iteration"], "run_dir": str(res["run_dir"]),
             "curve_env_steps": [int(v) for v in np.asarray(ev["env_steps"])[0]],
             f"curve_{curve_key}": curve.tolist(),
             **{f"curve_{k}": np.asarray(ev[k]).tolist() for k in extra_curves}}

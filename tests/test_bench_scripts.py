@@ -244,6 +244,32 @@ def test_mpe_table1_tiny_run_resume_and_pem_comparison(tmp_path, monkeypatch, ca
     assert "was made with --steps 32 --seeds 3 --mpe-version v2" in capsys.readouterr().err
 
 
+def test_a_study_cell_cut_short_resumes_its_run_from_the_checkpoint(tmp_path):
+    """A cell whose run stopped after its first checkpoint (an event raising there, as a kill would
+    stop it) is continued by the next ``train_row`` of the same config: same run directory, resumed
+    at the checkpoint, every evaluation in the row; a finished run or another config is not resumed."""
+    study = _load("experiments/_study.py")
+    from pemjax.config import load_config
+    from pemjax.runner import run_training
+    cfg = load_config("spread", "happo", {"total_steps": 48, "num_envs": 2, "rollout_len": 8, "hidden": [8],
+                                          "eval_every": 1, "eval_episodes": 2, "checkpoint_every": 1})
+    runs = tmp_path / "runs"
+
+    def stop(event, chunk):
+        if event == "checkpoint":
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_training(cfg, out_root=runs, progress=False, plot=False, events=[stop])
+    (cut,) = list(runs.iterdir())
+    assert study.unfinished_run(dataclasses.replace(cfg, seed=1), runs) is None      # another config
+    assert study.unfinished_run(cfg, runs) == cut
+    row = study.train_row(cfg, runs, False, "eval_return")
+    assert Path(row["run_dir"]) == cut and row["resumed_from_iteration"] == 1 and list(runs.iterdir()) == [cut]
+    assert row["curve_env_steps"] == [16, 32, 48] and (cut / "summary.json").exists()
+    assert study.unfinished_run(cfg, runs) is None                                   # finished now
+
+
 def test_pem_ablation_and_entropy_noise_tiny_runs(tmp_path, monkeypatch, capsys):
     ab = _load("experiments/pem_ablation.py")
     real = ab.mode_config
