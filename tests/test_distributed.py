@@ -89,21 +89,19 @@ def runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("distributed")
     cache = tmp / "cache"
     out = {}
-    # one process training all 4 seeds
-    p = start_cli(ARGS + ["--seeds", "4", "--out", str(tmp / "one")], cache, production=False)
-    stdout, stderr = p.communicate(timeout=600)
-    assert p.returncode == 0, stderr[-3000:]
-    out["one"] = _only_run(tmp / "one")
-    # one process, two (emulated) devices, several chunks: the single-node multi-device case
+    # one process training all 4 seeds, and (at the same time: separate outputs and caches) one
+    # process with two emulated devices over several chunks, the single-node multi-device case
+    one = start_cli(ARGS + ["--seeds", "4", "--out", str(tmp / "one")], cache, production=False)
     flags = os.environ.get("XLA_FLAGS", "")
     os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count=2".strip()
     try:
-        p = start_cli(ARGS + ["--seeds", "4", "--out", str(tmp / "devices")], tmp / "cache_devices", production=False)
+        devices = start_cli(ARGS + ["--seeds", "4", "--out", str(tmp / "devices")], tmp / "cache_devices",
+                            production=False)
     finally:
         os.environ["XLA_FLAGS"] = flags
-    stdout, stderr = p.communicate(timeout=600)
-    assert p.returncode == 0, stderr[-3000:]
-    out["devices"] = _only_run(tmp / "devices")
+    for name, (rc, _, stderr) in zip(("one", "devices"), _wait([one, devices])):
+        assert rc == 0, stderr[-3000:]
+        out[name] = _only_run(tmp / name)
     # two processes of 2 seeds each, uninterrupted, with the (non-interactive) progress lines
     res = _wait(_start_group(tmp / "two", cache, 4, progress=True))
     assert [r[0] for r in res] == [0, 0], [r[2][-3000:] for r in res]

@@ -64,13 +64,15 @@ def runs(tmp_path_factory):
     out = {}
     # two independent processes with separate compilation caches (each compiles on its own): "a",
     # uninterrupted, and the kill chain "k", whose later processes reuse its own cache
-    p = _train(tmp / "a", tmp / "cache_a", plot=True)
+    # the kill chain: die after chunk 2's metrics but before its checkpoint; resume and die right
+    # after the resumed process's first checkpoint; resume to the end. "a" and the chain's first
+    # process share nothing, so they run at once (each compiles on its own, on its own core)
+    k = tmp / "k"
+    pa, pk = _start(tmp / "a", tmp / "cache_a", plot=True), _start(k, tmp / "cache_k", kill="metrics:2")
+    p, pk = _wait(pa), _wait(pk)
     assert p.returncode == 0, p.stderr[-3000:]
     out["a"], out["a_stdout"] = _only_run(tmp / "a"), p.stdout
-    # the kill chain: die after chunk 2's metrics but before its checkpoint; resume and die right
-    # after the resumed process's first checkpoint; resume to the end
-    k = tmp / "k"
-    p = _train(k, tmp / "cache_k", kill="metrics:2")
+    p = pk
     assert p.returncode == -signal.SIGKILL, (p.returncode, p.stderr[-3000:])
     run = _only_run(k)
     out["after_kill_1"] = {"checkpoints": ckpt.valid_iterations(run / "checkpoints"),
