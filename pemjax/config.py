@@ -108,8 +108,8 @@ class Config:
     #: the learners' values and targets are on this scale (returns are reported unscaled); 1 = as is
     reward_scale: float = 1.0
     #: off-policy: a transition that ends an episode by truncation (the time limit) bootstraps from
-    #: the state it reached (true, HARL's choice); false stores it as terminal, so the targets see a
-    #: finite-horizon return (as PyMARL / JaxMARL do for their QMIX)
+    #: the state it reached (true, HARL's and PyMARL's choice); false stores it as terminal, so the
+    #: targets see a finite-horizon return
     bootstrap_truncated: bool = True
     #: TD3: exploration noise, target-policy smoothing noise and its clip (all x half the action
     #: range), actor update every policy_freq critic updates; HATD3's agent order fixed or random
