@@ -299,6 +299,35 @@ def test_qmix_mixer_init_scale_scales_only_the_weight_outputs():
     assert float(jnp.max(g_base)) < 1e-6 < float(jnp.min(g_small))
 
 
+def test_qmix_learns_a_one_step_additive_game():
+    """A one-step cooperative game whose answer is known: every agent i is paid 1 for action i + 1
+    (team reward = the count, minus 4), joint actions uniformly random, every step terminal. QMIX's
+    update alone must fit Q_tot (loss -> 0) and its greedy joint action must be (1, 2, 3)."""
+    _, fam = _family("qmix", hidden=[64, 64])
+    q, n = fam.learner, fam.env.num_agents
+    like = fam.transition_like()
+    b = 256
+
+    def batch(key):
+        a = jax.random.randint(key, (b, n), 0, fam.env.action_dim)
+        obs, gs = jnp.full((b,) + like["obs"].shape, 0.5), jnp.full((b,) + like["gs"].shape, 0.5)
+        r = jnp.sum(a == jnp.arange(1, n + 1), axis=1).astype(jnp.float32) - 4.0
+        return {"obs": obs, "gs": gs, "action": a, "reward": r, "terminated": jnp.ones((b,)),
+                "next_obs": obs, "next_gs": gs}
+
+    @jax.jit
+    def train(ls):
+        def one(ls, key):
+            ls, met = q.update(key, ls, jax.tree_util.tree_map(lambda v: v[None], batch(key)))
+            return ls, met["q_loss"]
+        return jax.lax.scan(one, ls, jax.random.split(jax.random.PRNGKey(1), 1500))
+
+    ls, losses = train(q.init(jax.random.PRNGKey(0)))
+    greedy = q.act(ls["params"], jnp.full(like["obs"].shape, 0.5))
+    assert np.asarray(greedy).tolist() == [1, 2, 3], (np.asarray(greedy), float(losses[-1]))
+    assert float(losses[0]) > 1.0 and float(jnp.mean(losses[-100:])) < 1e-2, (float(losses[0]), float(losses[-1]))
+
+
 def test_epsilon_greedy_only_picks_valid_actions_and_anneals():
     _, fam = _family("ddqn", epsilon_anneal_steps=1000)
     q = fam.learner
