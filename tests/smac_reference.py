@@ -211,7 +211,6 @@ def observe(race, pos, hp, shield, cooldown, energy, utype, n_units, n_enemies) 
     n_all = n_units + n_enemies
     ty = unit_types(race, utype)
     avail = avail_actions(race, pos, hp, energy, utype, n_units, n_enemies)
-    onehot = lambda u: _onehot_type(utype, u)
     out = []
     for i in range(n_units):
         row = []
@@ -219,7 +218,7 @@ def observe(race, pos, hp, shield, cooldown, energy, utype, n_units, n_enemies) 
             out.append(np.zeros(10 + 10 * n_enemies + 9 * (n_units - 1)))
             continue
         f = lambda u: _unit_features(ty, u, hp, shield, cooldown, energy)
-        row += [*f(i), *onehot(i), *[float(a) for a in avail[i, FIRST_MOVE:FIRST_TARGET]]]
+        row += [*f(i), *_onehot_type(utype, i), *[float(a) for a in avail[i, FIRST_MOVE:FIRST_TARGET]]]
         sight = ty[i].sight
 
         def seen(u, with_attackable):
@@ -231,7 +230,7 @@ def observe(race, pos, hp, shield, cooldown, energy, utype, n_units, n_enemies) 
             if with_attackable:
                 head.append(float(avail[i, FIRST_TARGET + u - n_units] and not ty[i].healer))
             return head + [dist / sight, (float(pos[u][0]) - float(pos[i][0])) / sight,
-                           (float(pos[u][1]) - float(pos[i][1])) / sight, h, sh, *onehot(u)]
+                           (float(pos[u][1]) - float(pos[i][1])) / sight, h, sh, *_onehot_type(utype, u)]
 
         for j in range(n_enemies):
             row += seen(n_units + j, True)

@@ -233,7 +233,7 @@ def test_q_adam_eps_and_weight_decay_make_the_first_step_adamw_written_out():
     g = jax.tree_util.tree_map(lambda a, b: np.asarray(a, np.float64) - np.asarray(b, np.float64),
                                plus_g["params"], ls["params"])
     lr, eps, wd = 1e-2, 1e-3, 0.1
-    cfg, fam = _family("ddqn", actor_lr=lr, q_adam_eps=eps, q_weight_decay=wd, **big)
+    _, fam = _family("ddqn", actor_lr=lr, q_adam_eps=eps, q_weight_decay=wd, **big)
     new, _ = jax.jit(fam.learner.update)(None, fam.learner.init(jax.random.PRNGKey(0)), batch)
     expect = jax.tree_util.tree_map(lambda p, gg: np.asarray(p, np.float64) - lr * (gg / (np.abs(gg) + eps)
                                                                                       + wd * np.asarray(p, np.float64)),

@@ -68,11 +68,10 @@ def runs(tmp_path_factory):
     # after the resumed process's first checkpoint; resume to the end. "a" and the chain's first
     # process share nothing, so they run at once (each compiles on its own, on its own core)
     k = tmp / "k"
-    pa, pk = _start(tmp / "a", tmp / "cache_a", plot=True), _start(k, tmp / "cache_k", kill="metrics:2")
-    p, pk = _wait(pa), _wait(pk)
-    assert p.returncode == 0, p.stderr[-3000:]
-    out["a"], out["a_stdout"] = _only_run(tmp / "a"), p.stdout
-    p = pk
+    procs = _start(tmp / "a", tmp / "cache_a", plot=True), _start(k, tmp / "cache_k", kill="metrics:2")
+    a, p = (_wait(q) for q in procs)
+    assert a.returncode == 0, a.stderr[-3000:]
+    out["a"], out["a_stdout"] = _only_run(tmp / "a"), a.stdout
     assert p.returncode == -signal.SIGKILL, (p.returncode, p.stderr[-3000:])
     run = _only_run(k)
     out["after_kill_1"] = {"checkpoints": ckpt.valid_iterations(run / "checkpoints"),
