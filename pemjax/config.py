@@ -139,6 +139,12 @@ class Config:
     #: and decoupled weight decay (AdamW; 0 = plain Adam, the default)
     q_adam_eps: float = 1e-8
     q_weight_decay: float = 0.0
+    #: QMIX: the mixer, "qmix" (the monotonic hypernetwork mixer) or "vdn" (Q_tot = sum_i Q_i, no
+    #: parameters: VDN, Sunehag et al., 2018)
+    mixer: str = "qmix"
+    #: DDQN / QMIX: copy the online networks into the targets every this many updates (a hard
+    #: update, PyMARL's and JaxMARL's choice); 0 (the default) moves them by polyak every update
+    target_update_every: int = 0
     huber_delta: float = 10.0
     use_huber: bool = True
     value_clip: bool = True
@@ -458,7 +464,9 @@ def _validate_offpolicy(cfg: Config, env) -> None:
                 "mixer_embed", "hypernet_hidden"):
         if getattr(cfg, key) < 1:
             _fail(key, getattr(cfg, key), "must be a positive integer (>= 1)")
-    for key in ("warmup_steps", "epsilon_anneal_steps"):
+    if cfg.mixer not in ("qmix", "vdn"):
+        _fail("mixer", cfg.mixer, "must be qmix (the monotonic hypernetwork mixer) or vdn (the sum)")
+    for key in ("warmup_steps", "epsilon_anneal_steps", "target_update_every"):
         if getattr(cfg, key) < 0:
             _fail(key, getattr(cfg, key), "must be an integer >= 0")
     if cfg.replay_batch_size > cfg.buffer_size:

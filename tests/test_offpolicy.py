@@ -220,6 +220,75 @@ def test_double_q_target_matches_numpy(delta):
     assert float(met["q_loss"]) == pytest.approx(loss, rel=1e-4)
 
 
+def test_vdn_mixer_target_loss_and_diagnostics_match_numpy():
+    """``mixer = "vdn"``: Q_tot = sum_i Q_i(o_i, a_i), the target r + gamma (1 - d) sum_i Q'_i(o'_i,
+    argmax_a Q_i(o'_i, a)) (double Q per agent, then summed), the squared error's mean; the update's
+    diagnostics are the same means and a mixer gain of exactly 1."""
+    cfg, fam = _family("qmix", share_q_params=False, mixer="vdn")
+    q = fam.learner
+    ls = q.init(jax.random.PRNGKey(0))
+    assert set(ls["params"]) == {"q"}                                # no mixer parameters
+    ls = {**ls, "target": jax.tree_util.tree_map(lambda v: v * 0.7, ls["params"])}
+    batch = _batch(fam, jax.random.PRNGKey(1))
+    _, met = jax.jit(q.update)(jax.random.PRNGKey(2), ls, jax.tree_util.tree_map(lambda v: v[None], batch))
+    b, n = batch["obs"].shape[:2]
+    q_sa, q_next = np.zeros((b, n)), np.zeros((b, n))
+    for i in range(n):
+        online = _np_mlp(_take(ls["params"]["q"], i), np.asarray(batch["next_obs"])[:, i])
+        target = _np_mlp(_take(ls["target"]["q"], i), np.asarray(batch["next_obs"])[:, i])
+        q_next[:, i] = target[np.arange(b), np.argmax(online, axis=1)]
+        q_sa[:, i] = _np_mlp(_take(ls["params"]["q"], i), np.asarray(batch["obs"])[:, i])[
+            np.arange(b), np.asarray(batch["action"])[:, i]]
+    y = np.asarray(batch["reward"]) + cfg.gamma * (1 - np.asarray(batch["terminated"])) * q_next.sum(1)
+    assert float(met["q_loss"]) == pytest.approx(np.mean((q_sa.sum(1) - y) ** 2), rel=1e-4)
+    assert float(met["q_tot"]) == pytest.approx(q_sa.sum(1).mean(), rel=1e-4, abs=1e-5)
+    assert float(met["q_taken"]) == pytest.approx(q_sa.mean(), rel=1e-4, abs=1e-5)
+    assert float(met["td_target"]) == pytest.approx(y.mean(), rel=1e-4, abs=1e-5)
+    assert float(met["mixer_gain"]) == 1.0
+
+
+def test_qmix_mixer_gain_is_the_mean_derivative_of_q_tot_by_finite_differences():
+    _, fam = _family("qmix")
+    q = fam.learner
+    ls = q.init(jax.random.PRNGKey(0))
+    batch = _batch(fam, jax.random.PRNGKey(1))
+    _, met = jax.jit(q.update)(None, ls, jax.tree_util.tree_map(lambda v: v[None], batch))
+    q_i = np.asarray(jax.jit(q._chosen)(q.q_net.apply_all(ls["params"]["q"], batch["obs"]), batch["action"]), np.float64)
+    mixed = jax.jit(q.mixed)
+    mix = lambda v: np.asarray(mixed(ls["params"]["mixer"], jnp.asarray(v, jnp.float32), batch["gs"]), np.float64)
+    h, fd = 1e-2, []
+    for i in range(q_i.shape[1]):
+        e = np.zeros_like(q_i)
+        e[:, i] = h
+        fd.append((mix(q_i + e) - mix(q_i - e)) / (2 * h))
+    assert float(met["mixer_gain"]) == pytest.approx(np.mean(fd), rel=2e-2)
+    assert float(met["mixer_gain"]) > 0 and float(met["mixer_gain"]) != pytest.approx(1.0, abs=1e-3)
+
+
+@pytest.mark.parametrize("algo", ["ddqn", "qmix"])
+def test_hard_target_updates_copy_the_online_networks_every_k_updates(algo):
+    """``target_update_every`` = 3: the targets stay at their start for updates 1-2, equal the online
+    networks right after update 3, stay there through 4-5 and are copied again at 6 (no polyak)."""
+    _, fam = _family(algo, target_update_every=3, polyak=0.5)
+    q = fam.learner
+    ls = q.init(jax.random.PRNGKey(0))
+    ls = {**ls, "target": jax.tree_util.tree_map(lambda v: v * 0.5, ls["params"])}
+    start = ls["target"]
+    step = jax.jit(q.update)
+    same = lambda a, b: all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in
+                            zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+    copied = None
+    for k in range(1, 7):
+        ls, _ = step(None, ls, jax.tree_util.tree_map(lambda v: v[None], _batch(fam, jax.random.PRNGKey(k))))
+        assert int(ls["updates"]) == k
+        if k % 3 == 0:
+            assert same(ls["target"], ls["params"]) and not same(ls["target"], start)
+            copied = ls["params"]
+        else:
+            assert same(ls["target"], start if copied is None else copied)
+            assert not same(ls["target"], ls["params"])
+
+
 def test_q_adam_eps_and_weight_decay_make_the_first_step_adamw_written_out():
     """One DDQN update from a fresh optimiser state: Adam's bias-corrected moments are g and g^2
     there, so the step is exactly ``-lr (g / (|g| + eps) + wd p)``; the gradient g comes from the
@@ -507,6 +576,8 @@ def test_nan_guard_stops_an_off_policy_run_with_the_last_good_checkpoint(tmp_pat
     ({"algo": "matd3", "reward_scale": 0.0}, "reward_scale"),
     ({"algo": "ddqn", "env_kwargs": {"continuous": False}, "q_adam_eps": 0.0}, "q_adam_eps"),
     ({"algo": "qmix", "env_kwargs": {"continuous": False}, "q_weight_decay": -0.1}, "q_weight_decay"),
+    ({"algo": "qmix", "env_kwargs": {"continuous": False}, "mixer": "sum"}, "mixer='sum'"),
+    ({"algo": "ddqn", "env_kwargs": {"continuous": False}, "target_update_every": -1}, "target_update_every"),
 ])
 def test_bad_off_policy_configs_are_one_line_errors(over, needle):
     algo = over.pop("algo")

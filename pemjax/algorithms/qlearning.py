@@ -9,6 +9,15 @@ actions of heterogeneous agents) and, for environments that have them, the per-s
 - QMIX (Rashid et al., 2018): ``Q_tot = mixer(Q_1(o_1, a_1), ..., Q_N(o_N, a_N); s)``, monotonic
   in every ``Q_i`` (``pemjax.networks.QMixer``); ``y = r + gamma (1 - terminated) Q'_tot(s',
   [Q'_i(o'_i, argmax_a Q_i(o'_i, a))]_i)``; loss ``mse(Q_tot, y)``. The mixer has a target too.
+  With ``mixer = "vdn"`` the mixer is the sum ``Q_tot = sum_i Q_i`` (VDN, Sunehag et al., 2018).
+
+The targets follow the online networks by polyak (``(1 - polyak) target + polyak online`` after every
+update), or, with ``target_update_every`` = K > 0, are copied from them after every K-th update.
+
+Besides the loss and gradient norm, an update reports ``q_taken`` (the mean chosen-action value of
+the agents, ``Q_i(o_i, a_i)``) and ``td_target`` (the mean target ``y``); QMIX also ``q_tot`` (the
+mean mixed value) and ``mixer_gain`` (the mean ``dQ_tot / dQ_i`` over the batch and the agents, 1 for
+VDN): what tells a mixer that amplifies the agents' values from one that passes them through.
 
 With ``td_huber_delta`` = d > 0 the squared TD error ``e^2`` becomes Huber's: ``e^2`` for ``|e| <= d``,
 ``2 d |e| - d^2`` beyond (twice optax's ``huber_loss``, so that it equals the squared error where the
@@ -48,7 +57,7 @@ class QLearning:
         self.q_net = AgentMLP(PlainMLP(tuple(cfg.hidden), self.adim, cfg.activation, cfg.layer_norm), self.n,
                               env.obs_mask, shared=cfg.share_q_params)
         self.mixer = (QMixer(self.n, embed=cfg.mixer_embed, hyper_hidden=cfg.hypernet_hidden,
-                             init_scale=cfg.mixer_init_scale) if mix else None)
+                             init_scale=cfg.mixer_init_scale) if mix and cfg.mixer == "qmix" else None)
         self.gs_dim = env.global_state_dim
         self.tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
                               optax.adamw(cfg.actor_lr, eps=cfg.q_adam_eps, weight_decay=cfg.q_weight_decay))
@@ -56,9 +65,12 @@ class QLearning:
     def init(self, key) -> Dict[str, Any]:
         k_q, k_m = jax.random.split(key)
         params = {"q": self.q_net.init(k_q)}
-        if self.mix:
+        if self.mixer is not None:
             params["mixer"] = self.mixer.init(k_m, jnp.zeros((self.n,)), jnp.zeros((self.gs_dim,)))
-        return {"params": params, "target": params, "opt": self.tx.init(params)}
+        ls = {"params": params, "target": params, "opt": self.tx.init(params)}
+        if self.cfg.target_update_every > 0:   # the updates taken, for the hard target copies
+            ls["updates"] = jnp.zeros((), jnp.int32)
+        return ls
 
     # ---- acting --------------------------------------------------------------------------------
     def _legal(self, avail: Optional[jax.Array]):
@@ -85,6 +97,12 @@ class QLearning:
         return jnp.where(explore, random, greedy)
 
     # ---- learning --------------------------------------------------------------------------------
+    def mixed(self, mixer_params, q, gs):
+        """``Q_tot [B]`` from the agents' values ``q [B, N]`` and the global state ``gs [B, G]``."""
+        if self.mixer is None:   # VDN
+            return jnp.sum(q, axis=-1)
+        return self.mixer.apply(mixer_params, q, gs)
+
     def _chosen(self, q_all, actions):
         return jnp.take_along_axis(q_all, actions[..., None].astype(jnp.int32), axis=-1)[..., 0]
 
@@ -99,22 +117,34 @@ class QLearning:
         not_done = 1.0 - batch["terminated"]
 
         if self.mix:
-            y = batch["reward"] + cfg.gamma * not_done * self.mixer.apply(target["mixer"], q_next, batch["next_gs"])
+            y = batch["reward"] + cfg.gamma * not_done * self.mixed(target.get("mixer"), q_next, batch["next_gs"])
         else:
             y = batch["reward"][:, None] + cfg.gamma * not_done[:, None] * q_next
         y = jax.lax.stop_gradient(y)
 
         def loss(params):
-            q = self._chosen(self.q_net.apply_all(params["q"], batch["obs"]), batch["action"])   # [B, N]
-            if self.mix:
-                q = self.mixer.apply(params["mixer"], q, batch["gs"])
-            return jnp.mean(td_loss(q - y, cfg.td_huber_delta))
+            q_i = self._chosen(self.q_net.apply_all(params["q"], batch["obs"]), batch["action"])   # [B, N]
+            q = self.mixed(params.get("mixer"), q_i, batch["gs"]) if self.mix else q_i
+            return jnp.mean(td_loss(q - y, cfg.td_huber_delta)), (q_i, q)
 
-        l, g = jax.value_and_grad(loss)(ls["params"])
+        (l, (q_i, q)), g = jax.value_and_grad(loss, has_aux=True)(ls["params"])
         updates, opt = self.tx.update(g, ls["opt"], ls["params"])
         params = optax.apply_updates(ls["params"], updates)
-        return ({"params": params, "opt": opt, "target": polyak(target, params, cfg.polyak)},
-                {"q_loss": l, "q_grad_norm": optax.tree_utils.tree_norm(g)})
+        met = {"q_loss": l, "q_grad_norm": optax.tree_utils.tree_norm(g), "q_taken": jnp.mean(q_i),
+               "td_target": jnp.mean(y)}
+        if self.mix:
+            # dQ_tot/dQ_i at the batch's values (each Q_tot[b] depends on its own row q_i[b] only)
+            _, pull = jax.vjp(lambda qq: self.mixed(ls["params"].get("mixer"), qq, batch["gs"]), q_i)
+            met.update(q_tot=jnp.mean(q), mixer_gain=jnp.mean(pull(jnp.ones_like(q))[0]))
+        new = {"params": params, "opt": opt}
+        if cfg.target_update_every > 0:
+            count = ls["updates"] + 1
+            copy = count % cfg.target_update_every == 0
+            new["target"] = jax.tree_util.tree_map(lambda t, o: jnp.where(copy, o, t), target, params)
+            new["updates"] = count
+        else:
+            new["target"] = polyak(target, params, cfg.polyak)
+        return new, jax.lax.stop_gradient(met)
 
     def export(self, ls) -> Dict[str, Any]:
         return {"actor": ls["params"]}
