@@ -578,6 +578,8 @@ def test_nan_guard_stops_an_off_policy_run_with_the_last_good_checkpoint(tmp_pat
     ({"algo": "qmix", "env_kwargs": {"continuous": False}, "q_weight_decay": -0.1}, "q_weight_decay"),
     ({"algo": "qmix", "env_kwargs": {"continuous": False}, "mixer": "sum"}, "mixer='sum'"),
     ({"algo": "ddqn", "env_kwargs": {"continuous": False}, "target_update_every": -1}, "target_update_every"),
+    ({"algo": "ddqn", "env_kwargs": {"continuous": False}, "mixer": "vdn"}, "has no mixer"),
+    ({"algo": "matd3", "target_update_every": 100}, "DDQN / QMIX only"),
 ])
 def test_bad_off_policy_configs_are_one_line_errors(over, needle):
     algo = over.pop("algo")
