@@ -144,7 +144,7 @@ class QLearning:
             new["updates"] = count
         else:
             new["target"] = polyak(target, params, cfg.polyak)
-        return new, jax.lax.stop_gradient(met)
+        return new, met
 
     def export(self, ls) -> Dict[str, Any]:
         return {"actor": ls["params"]}
