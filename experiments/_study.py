@@ -130,7 +130,8 @@ def train_row(cfg, runs_root: Path, progress: bool, curve_key: str, extra_curves
     s, ev = res["summary"], res["output"]["eval"]
     curve = np.asarray(ev[curve_key])  # [seeds, evals]
     mean, ci = mean_ci95(curve[:, -1])
-    return {"env": cfg.env, "algo": cfg.algo, "seeds": cfg.seeds, "steps_per_seed": s["total_steps"],
+    return {"env": cfg.env, "algo": cfg.algo, "seeds": cfg.seeds, "seed_offset": cfg.seed_offset,
+            "steps_per_seed": s["total_steps"],
             "final_mean": float(mean), "final_ci95": float(ci), "final_per_seed": [float(v) for v in curve[:, -1]],
             "wall_s": wall, "compile_s": s["compile_time_s"], "steps_per_second": s["steps_per_second"],
             "resumed_from_iteration": s["resumed_from_iteration"], "run_dir": str(res["run_dir"]),
@@ -182,6 +183,8 @@ def previous_rows(path: Path, a: argparse.Namespace, fail: Callable[[str], None]
         old_args, rows = old["args"], list(old["runs"])
     except (ValueError, KeyError, TypeError) as e:
         fail(f"--resume: {path} is not a study result ({e}); move it away or drop --resume")
+    # a key an older result did not record had its default then (seed_offset: 0)
+    old_args = {"seed_offset": 0, **old_args}
     if any(old_args.get(k) != getattr(a, k) for k in keys):
         made = " ".join(f"--{k.replace('_', '-')} {old_args.get(k)}" for k in keys)
         fail(f"--resume: {path} was made with {made}, not {' / '.join(str(getattr(a, k)) for k in keys)}; "

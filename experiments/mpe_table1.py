@@ -74,17 +74,28 @@ def parse_args(argv=None):
     p.add_argument("--mpe-version", choices=("v2", "v3"), default="v2",
                    help="v2 (PettingZoo 1.22, the paper's tasks, default) or v3 (mpe2, this project's default env)")
     p.add_argument("--resume", action="store_true",
-                   help="keep the cells already in --out's mpe_table1_<version>.json (same --steps, --seeds and "
-                        "--mpe-version) and run only the others")
+                   help="keep the cells already in --out's mpe_table1_<version>.json (same --steps, --seeds, "
+                        "--seed-offset and --mpe-version) and run only the others")
+    p.add_argument("--seed-offset", type=int, default=0,
+                   help="train seeds OFFSET .. OFFSET+seeds-1 (default 0): the same seeds a larger call trains, so "
+                        "a study's seeds can be run in parts (each with its own --out) and joined with --merge")
+    p.add_argument("--merge", nargs="+", metavar="JSON",
+                   help="train nothing: join the cells of these mpe_table1 results (same --mpe-version and steps, "
+                        "disjoint seeds per cell) into --out's mpe_table1_<version>.json / .png")
     a = p.parse_args(argv)
     _study.check_common_arguments(a, fail, ENVS, example="2e6")
-    _study.make_configs(a, lambda e, al, st, se: config_for(e, al, st, se, a.mpe_version), fail)
+    if a.seed_offset < 0:
+        fail(f"--seed-offset {a.seed_offset} must be an integer >= 0 (the index of the first seed)")
+    if a.merge and a.resume:
+        fail("--merge trains nothing, so --resume has no meaning with it; drop one")
+    if not a.merge:
+        _study.make_configs(a, lambda e, al, st, se: config_for(e, al, st, se, a.mpe_version, a.seed_offset), fail)
     return a
 
 
-def config_for(env: str, algo: str, steps: int, seeds: int, version: str = "v2"):
+def config_for(env: str, algo: str, steps: int, seeds: int, version: str = "v2", seed_offset: int = 0):
     # HARL's MPE settings are the env files' defaults; only the budget, seeds and version are set here
-    return load_config(env, algo, {"total_steps": steps, "seeds": seeds,
+    return load_config(env, algo, {"total_steps": steps, "seeds": seeds, "seed_offset": seed_offset,
                                    "env_kwargs": {"continuous": True, "version": version}})
 
 
@@ -141,8 +152,8 @@ def plot_curves(rows: Sequence[Dict[str, Any]], version: str, path: Path) -> Non
 
 def result_json(a, rows, complete: bool) -> Dict[str, Any]:
     return {"complete": complete, "mpe_version": a.mpe_version,
-            "args": {"steps": a.steps, "seeds": a.seeds, "envs": a.envs, "algos": a.algos,
-                     "mpe_version": a.mpe_version},
+            "args": {"steps": a.steps, "seeds": a.seeds, "seed_offset": a.seed_offset, "envs": a.envs,
+                     "algos": a.algos, "mpe_version": a.mpe_version},
             "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count()},
             "xla_flags": os.environ.get("XLA_FLAGS", ""), "paper": PAPER,
             "config_note": "continuous actions, HARL's MPE settings (pemjax/configs/mpe.toml); Std = std over "
@@ -155,7 +166,8 @@ def main(argv=None) -> int:
     out_dir, runs_root = Path(a.out), Path(a.runs)
     name = f"mpe_table1_{a.mpe_version}"
     json_path, png_path = out_dir / f"{name}.json", out_dir / f"{name}.png"
-    rows = _study.previous_rows(json_path, a, fail, keys=("steps", "seeds", "mpe_version")) if a.resume else []
+    rows = (_study.previous_rows(json_path, a, fail, keys=("steps", "seeds", "seed_offset", "mpe_version"))
+            if a.resume else [])
 
     def run_cell(cfg):
         r = _study.train_row(cfg, runs_root, not a.no_progress, "eval_return")

@@ -60,6 +60,10 @@ class Config:
     algo: str = "happo"
     seeds: int = 1
     seed: int = 0
+    #: the runs are seeds ``seed_offset .. seed_offset + seeds - 1`` of the base ``seed``: seed i's key
+    #: is ``split(PRNGKey(seed), n)[i]`` for any n > i, so a study can train seeds 0-1 in one call and
+    #: seeds 2-3 in another (``seed_offset=2``) and get the same four seeds as one four-seed call
+    seed_offset: int = 0
     #: environment steps per seed (each step of one parallel environment counts once)
     total_steps: int = 2_000_000
     num_envs: int = 20
@@ -390,6 +394,8 @@ def validate(cfg: Config) -> Config:
         v = getattr(cfg, key)
         if v < 1:
             _fail(key, v, "must be a positive integer (>= 1)")
+    if cfg.seed_offset < 0:
+        _fail("seed_offset", cfg.seed_offset, "must be an integer >= 0 (the index of the first seed)")
     for key in ("actor_lr", "critic_lr", "adam_eps", "max_grad_norm", "huber_delta", "std_x_coef", "std_y_coef",
                 "kl_threshold"):
         v = getattr(cfg, key)

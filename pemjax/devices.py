@@ -43,8 +43,13 @@ def _place(cfg: Config, values):
 
 def seed_keys(cfg: Config):
     """The per-run keys ``[runs, 2]`` (the seeds' keys, repeated for every sweep point), placed on
-    the run sharding when there is one."""
-    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.seeds)
+    the run sharding when there is one. Seed i's key is ``split(PRNGKey(cfg.seed), n)[i]``, the
+    same for every n > i (JAX's partitionable threefry), so seeds ``seed_offset ..`` trained in one
+    call are those seeds of a larger call."""
+    if cfg.seed_offset and not jax.config.jax_threefry_partitionable:
+        raise ConfigError("config: seed_offset needs jax_threefry_partitionable (the default from JAX 0.5): without it "
+                         "a seed's key depends on how many seeds are split; set it or use seed_offset=0")
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.seed_offset + cfg.seeds)[cfg.seed_offset:]
     points = cfg.num_runs // cfg.seeds
     if points > 1:
         keys = jax.numpy.tile(keys, (points, 1))
