@@ -192,6 +192,58 @@ def previous_rows(path: Path, a: argparse.Namespace, fail: Callable[[str], None]
     return rows
 
 
+def merge_rows(sources: Sequence[Tuple[str, Sequence[Dict[str, Any]]]], fail: Callable[[str], None],
+               curve_key: str, key: Callable[[Dict[str, Any]], tuple] = lambda r: (r["env"], r["algo"])) -> list:
+    """The rows of several studies (``sources``: ``(name, rows)`` pairs) joined cell by cell: a cell's
+    parts must hold disjoint seeds (a row's seeds are ``seed_offset .. seed_offset + seeds - 1``;
+    rows without ``seed_offset`` start at 0), the same env steps per seed and the same evaluation
+    points, else ``fail``. A merged row has the parts' per-seed curves (every ``curve_*`` list) in
+    seed order, ``seeds`` = their count, ``seed_indices``, ``final_mean`` / ``final_ci95`` /
+    ``final_per_seed`` of ``curve_key`` recomputed over all of them, ``wall_s`` / ``compile_s`` summed
+    over the parts (each part trained alone) and ``parts`` (each part's source, seeds, wall time,
+    steps/s and run directory)."""
+    from pemjax.stats import mean_ci95
+
+    cells: Dict[tuple, list] = {}
+    for name, rows in sources:
+        for r in rows:
+            cells.setdefault(key(r), []).append((name, r))
+    out = []
+    for cell, parts in cells.items():
+        where = " / ".join(str(c) for c in cell)
+        parts = sorted(parts, key=lambda p: p[1].get("seed_offset", 0))
+        indices: List[int] = []
+        for name, r in parts:
+            first = r.get("seed_offset", 0)
+            mine = list(range(first, first + r["seeds"]))
+            twice = sorted(set(mine) & set(indices))
+            if twice:
+                fail(f"--merge: {where} has seed(s) {twice} twice (again in {name}); merge parts with disjoint "
+                     f"seeds (--seed-offset)")
+            indices += mine
+        for field in ("steps_per_seed", "curve_env_steps"):
+            if any(r[field] != parts[0][1][field] for _, r in parts):
+                fail(f"--merge: {where}'s parts differ in {field} ({parts[0][0]} vs the others); merge runs of the "
+                     f"same budget and evaluation schedule")
+        order = np.argsort(indices, kind="stable")
+        m = dict(parts[0][1])
+        for k in [k for k in m if k.startswith("curve_") and k != "curve_env_steps"]:
+            per_seed = [row for _, r in parts for row in r[k]]
+            m[k] = [per_seed[i] for i in order]
+        finals = np.asarray(m[f"curve_{curve_key}"], np.float64)[:, -1]
+        mean, ci = mean_ci95(finals)
+        m.update(seeds=len(indices), seed_indices=sorted(indices), final_mean=float(mean), final_ci95=float(ci),
+                 final_per_seed=[float(v) for v in finals], wall_s=float(sum(r["wall_s"] for _, r in parts)),
+                 compile_s=float(sum(r["compile_s"] for _, r in parts)),
+                 parts=[{"source": name, "seed_offset": r.get("seed_offset", 0), "seeds": r["seeds"],
+                         "wall_s": r["wall_s"], "steps_per_second": r["steps_per_second"],
+                         "run_dir": r["run_dir"]} for name, r in parts])
+        for k in ("seed_offset", "steps_per_second", "run_dir", "resumed_from_iteration"):
+            m.pop(k, None)  # per part now (in ``parts``)
+        out.append(m)
+    return out
+
+
 def pem_comparisons(finals: Dict[Tuple[str, str], np.ndarray], envs: Sequence[str],
                     paper: Optional[Dict[str, Dict[str, tuple]]] = None) -> List[Dict[str, Any]]:
     """For every algorithm X with a PEM variant among ``finals`` (``{(env, algo): per-seed finals}``):

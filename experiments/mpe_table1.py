@@ -19,13 +19,19 @@ bands, one panel per env (the paper's Fig. 1).
     python experiments/mpe_table1.py [--steps 2e6] [--seeds 8] [--envs spread,reference]
         [--algos mappo,happo,pem_happo,haa2c,pem_haa2c,hatrpo,matd3,hatd3,pem_hatrpo,pem_mappo,masac
                  (the default: the paper's rows, then the registry's other continuous-action algorithms)]
-        [--mpe-version v2|v3] [--resume]
+        [--mpe-version v2|v3] [--resume] [--seed-offset 0]
         [--out experiments/results] [--runs runs/mpe_table1] [--no-progress]
+    python experiments/mpe_table1.py --merge A/mpe_table1_v2.json B/mpe_table1_v2.json --out DIR
 
-Writes ``mpe_table1_<version>.json`` / ``.png`` into ``--out``.
+Writes ``mpe_table1_<version>.json`` / ``.png`` into ``--out``. A long study can be run in parts:
+``--seed-offset K`` trains seeds K .. K+seeds-1, exactly the keys those seeds have in one larger call
+(each part with its own ``--out``), and ``--merge`` joins the parts' cells into one table (per-seed
+curves in seed order, the statistics over all seeds, ``wall s`` the parts' sum); seeds may not repeat
+within a cell.
 """
 from __future__ import annotations
 
+import json
 import os
 import platform
 import sys
@@ -88,7 +94,9 @@ def parse_args(argv=None):
         fail(f"--seed-offset {a.seed_offset} must be an integer >= 0 (the index of the first seed)")
     if a.merge and a.resume:
         fail("--merge trains nothing, so --resume has no meaning with it; drop one")
-    if not a.merge:
+    if a.merge:
+        merge_sources(a)
+    else:
         _study.make_configs(a, lambda e, al, st, se: config_for(e, al, st, se, a.mpe_version, a.seed_offset), fail)
     return a
 
@@ -161,11 +169,53 @@ def result_json(a, rows, complete: bool) -> Dict[str, Any]:
             "runs": rows, "pem_comparisons": pem_comparisons(rows)}
 
 
+def merge_sources(a) -> None:
+    """``--merge``: read the named results (their cells of --envs / --algos) into ``a.merge_sources``,
+    one-line errors first; sets ``a.steps`` to theirs, ``a.seeds`` / ``a.seed_offset`` to None (a
+    merged cell's seeds are its ``seed_indices``)."""
+    sources, steps = [], set()
+    for path in a.merge:
+        try:
+            res = json.loads(Path(path).read_text())
+            version, runs, made = res["mpe_version"], res["runs"], res["args"]["steps"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            fail(f"--merge: {path} is not an mpe_table1 result ({e}); give the mpe_table1_<version>.json files")
+        if version != a.mpe_version:
+            fail(f"--merge: {path} is on MPE {version}, not --mpe-version {a.mpe_version}; give --mpe-version "
+                 f"{version} or leave it out")
+        steps.add(made)
+        sources.append((str(path), [r for r in runs if r["env"] in a.envs and r["algo"] in a.algos]))
+    if len(steps) > 1:
+        fail(f"--merge: the results have different --steps ({', '.join(str(s) for s in sorted(steps))}); "
+             f"merge runs of one budget")
+    if not any(rows for _, rows in sources):
+        fail("--merge: the results hold no cell of --envs / --algos")
+    a.merge_sources, a.steps, a.seeds, a.seed_offset = sources, steps.pop(), None, None
+
+
+def merged_rows(a) -> List[Dict[str, Any]]:
+    """The cells of ``a.merge_sources`` joined seed by seed, in --envs x --algos order, with stats."""
+    order = {(e, al): i for i, (e, al) in enumerate((e, al) for e in a.envs for al in a.algos)}
+    rows = sorted(_study.merge_rows(a.merge_sources, fail, "eval_return"), key=lambda r: order[(r["env"], r["algo"])])
+    for r in rows:
+        r["stats"] = cell_stats(r)
+    return rows
+
+
 def main(argv=None) -> int:
     a = parse_args(argv)
     out_dir, runs_root = Path(a.out), Path(a.runs)
     name = f"mpe_table1_{a.mpe_version}"
     json_path, png_path = out_dir / f"{name}.json", out_dir / f"{name}.png"
+    if a.merge:
+        rows = merged_rows(a)
+        result = result_json(a, rows, True)
+        result["merged_from"] = list(a.merge)
+        print(results_table(rows, a.mpe_version))
+        write_json(json_path, result)
+        plot_curves(rows, a.mpe_version, png_path)
+        print(f"wrote {json_path} and {png_path}")
+        return 0
     rows = (_study.previous_rows(json_path, a, fail, keys=("steps", "seeds", "seed_offset", "mpe_version"))
             if a.resume else [])
 

@@ -54,6 +54,9 @@ def _load(rel: str):
     ("experiments/mpe_table1.py", ["--algos", "happo,ppo"], "unknown 'ppo'"),
     ("experiments/mpe_table1.py", ["--mpe-version", "v1"], "invalid choice"),
     ("experiments/mpe_table1.py", ["--seeds", "0"], "positive"),
+    ("experiments/mpe_table1.py", ["--seed-offset", "-1"], ">= 0"),
+    ("experiments/mpe_table1.py", ["--merge", "a.json", "--resume"], "drop one"),
+    ("experiments/mpe_table1.py", ["--merge", "/nonexistent.json"], "not an mpe_table1 result"),
     ("experiments/pem_ablation.py", ["--modes", "off,loud"], "unknown 'loud'"),
     ("experiments/pem_ablation.py", ["--betas", "0,1.0"], "[0, 1)"),
     ("experiments/pem_ablation.py", ["--betas", "x"], "comma-separated numbers"),
@@ -209,8 +212,8 @@ def test_mpe_table1_tiny_run_resume_and_pem_comparison(tmp_path, monkeypatch, ca
     t1 = _load("experiments/mpe_table1.py")
     real = t1.config_for
 
-    def tiny(env, algo, steps, seeds, version="v2"):
-        cfg = real(env, algo, steps, seeds, version)
+    def tiny(env, algo, steps, seeds, version="v2", seed_offset=0):
+        cfg = real(env, algo, steps, seeds, version, seed_offset)
         return dataclasses.replace(cfg, num_envs=2, rollout_len=8, hidden=(8,), eval_episodes=2, eval_every=1)
 
     monkeypatch.setattr(t1, "config_for", tiny)
@@ -232,6 +235,7 @@ def test_mpe_table1_tiny_run_resume_and_pem_comparison(tmp_path, monkeypatch, ca
     assert "| spread | HAPPO | 3 |" in out and "-61.64 / -71.73 / 10.85" in out and "PEM+HAPPO vs HAPPO" in out
     assert (tmp_path / "res" / "mpe_table1_v2.png").stat().st_size > 0
     # --resume keeps finished cells; another budget is refused
+    train_row = t1._study.train_row
     monkeypatch.setattr(t1._study, "train_row", lambda *a, **k: pytest.fail("--resume retrained a finished cell"))
     assert t1.main(argv + ["--resume"]) == 0
     assert json.loads((tmp_path / "res" / "mpe_table1_v2.json").read_text())["runs"] == res["runs"]
@@ -241,7 +245,32 @@ def test_mpe_table1_tiny_run_resume_and_pem_comparison(tmp_path, monkeypatch, ca
     assert kept["runs"] == res["runs"] and len(kept["pem_comparisons"]) == 1
     with pytest.raises(SystemExit):
         t1.main([a if a != "32" else "64" for a in argv] + ["--resume"])
-    assert "was made with --steps 32 --seeds 3 --mpe-version v2" in capsys.readouterr().err
+    assert "was made with --steps 32 --seeds 3 --seed-offset 0 --mpe-version v2" in capsys.readouterr().err
+    # the same three HAPPO seeds trained in two parts (seeds 0-1, then seed 2 alone) and merged are
+    # the three-seed call's seeds: per-seed curves equal (up to float rounding of the batched ops)
+    def part(name, seeds, offset):
+        return ["--steps", "32", "--seeds", str(seeds), "--seed-offset", str(offset), "--envs", "spread",
+                "--algos", "happo", "--out", str(tmp_path / name), "--runs", str(tmp_path / "runs"), "--no-progress"]
+
+    monkeypatch.setattr(t1._study, "train_row", train_row)
+    assert t1.main(part("p01", 2, 0)) == 0 and t1.main(part("p2", 1, 2)) == 0
+    p2 = json.loads((tmp_path / "p2" / "mpe_table1_v2.json").read_text())
+    assert p2["args"]["seed_offset"] == 2 and p2["runs"][0]["seed_offset"] == 2
+    parts = [str(tmp_path / n / "mpe_table1_v2.json") for n in ("p2", "p01")]   # any order
+    assert t1.main(["--merge", *parts, "--out", str(tmp_path / "merged")]) == 0
+    merged = json.loads((tmp_path / "merged" / "mpe_table1_v2.json").read_text())
+    (row,) = merged["runs"]
+    full = next(r for r in res["runs"] if r["algo"] == "happo")
+    assert row["seeds"] == 3 and row["seed_indices"] == [0, 1, 2] and merged["merged_from"] == parts
+    np.testing.assert_allclose(row["curve_eval_return"], full["curve_eval_return"], rtol=1e-5, atol=1e-4)
+    assert row["stats"]["final"] == pytest.approx(np.mean(row["final_per_seed"]))
+    assert row["wall_s"] == pytest.approx(sum(p["wall_s"] for p in row["parts"]))
+    assert "| spread | HAPPO | 3 |" in capsys.readouterr().out
+    # a seed twice in a cell is refused, naming it
+    with pytest.raises(SystemExit):
+        t1.main(["--merge", parts[0], str(tmp_path / "res" / "mpe_table1_v2.json"), "--out", str(tmp_path / "m2")])
+    assert "spread / happo has seed(s) [2] twice" in capsys.readouterr().err
+    assert not (tmp_path / "m2").exists()
 
 
 def test_a_study_cell_cut_short_resumes_its_run_from_the_checkpoint(tmp_path):
@@ -421,3 +450,39 @@ def test_offpolicy_flops_agree_with_a_hand_count(capsys):
     assert out["per_iteration"] == out["groups"] * (out["policy_freq"] * out["critic_update"] + out["actor_update"])
     assert out["needed_flops_per_s"] == pytest.approx(out["per_iteration"] * 1e6 / out["steps_per_iteration"] * 2 / 600)
     assert "GFLOP/s sustained" in capsys.readouterr().out
+
+
+def test_merge_rows_orders_seeds_and_refuses_mismatched_parts():
+    """``_study.merge_rows`` on hand-made rows: seeds sorted by index across parts (a part without
+    ``seed_offset`` starts at 0), statistics over all seeds, and one-line refusals for parts of
+    another budget or evaluation schedule."""
+    study = _load("experiments/_study.py")
+
+    def row(offset, curves, steps=100, evals=(50, 100)):
+        r = {"env": "spread", "algo": "matd3", "seeds": len(curves), "steps_per_seed": steps,
+             "curve_env_steps": list(evals), "curve_eval_return": curves, "final_mean": 0.0, "final_ci95": 0.0,
+             "final_per_seed": [c[-1] for c in curves], "wall_s": 10.0 * len(curves), "compile_s": 1.0,
+             "steps_per_second": 5.0, "run_dir": f"runs/{offset}", "resumed_from_iteration": 0}
+        if offset is not None:
+            r["seed_offset"] = offset
+        return r
+
+    errors = []
+
+    def fail(msg):
+        errors.append(msg)
+        raise SystemExit(2)
+
+    (m,) = study.merge_rows([("b", [row(1, [[-3.0, -2.0], [-5.0, -4.0]])]), ("a", [row(None, [[-1.0, -6.0]])])],
+                            fail, "eval_return")
+    assert m["seed_indices"] == [0, 1, 2] and m["seeds"] == 3
+    assert m["curve_eval_return"] == [[-1.0, -6.0], [-3.0, -2.0], [-5.0, -4.0]]
+    assert m["final_per_seed"] == [-6.0, -2.0, -4.0] and m["final_mean"] == pytest.approx(-4.0)
+    assert m["final_ci95"] > 0 and m["wall_s"] == 30.0 and m["compile_s"] == 2.0
+    assert [p["source"] for p in m["parts"]] == ["a", "b"] and "seed_offset" not in m and "run_dir" not in m
+    for other, needle in ((row(1, [[0.0, 0.0]], steps=200), "differ in steps_per_seed"),
+                          (row(1, [[0.0, 0.0]], evals=(40, 100)), "differ in curve_env_steps"),
+                          (row(0, [[0.0, 0.0]]), "seed(s) [0] twice")):
+        with pytest.raises(SystemExit):
+            study.merge_rows([("a", [row(None, [[-1.0, -6.0]])]), ("b", [other])], fail, "eval_return")
+        assert needle in errors[-1] and len(errors[-1].splitlines()) == 1

@@ -108,6 +108,7 @@ def test_train_runs_deterministic_and_seeds_differ(algo, extra):
     (["--sweep", "ppo_epoch=1,2"], "neither shapes nor control flow"),
     (["--sweep", "pem.beta=0,1.5"], "at sweep point pem.beta=1.5"),   # every point is validated
     (["--sweep", "entropy_coef="], "non-empty"),
+    (["--set", "seed_offset=-2"], "index of the first seed"),
 ])
 def test_cli_bad_input_one_line_exit_2_nothing_written(tmp_path, capsys, argv, needle):
     out = tmp_path / "runs"
@@ -126,6 +127,23 @@ def test_config_errors_are_config_errors():
     assert cfg.num_envs == 20 and cfg.rollout_len == 200 and cfg.ppo_epoch == 5 and cfg.hidden == (128, 128)
     assert load_config("spread", "pem_happo").pem.mode == "scalar"
     assert load_config("spread", "happo").pem.mode == "off"
+
+
+def test_seed_offset_gives_the_keys_those_seeds_have_in_a_larger_call():
+    """Seeds 2-4 trained alone (``seed_offset=2``) get exactly the keys of seeds 2-4 of a five-seed
+    call, for every base seed and sweep tiling; offset 0 is the keys as they always were."""
+    from pemjax.devices import seed_keys
+
+    for base in (0, 7):
+        full = np.asarray(seed_keys(load_config("spread", "happo", {"seeds": 5, "seed": base})))
+        np.testing.assert_array_equal(full, np.asarray(jax.random.split(jax.random.PRNGKey(base), 5)))
+        part = np.asarray(seed_keys(load_config("spread", "happo", {"seeds": 3, "seed": base, "seed_offset": 2})))
+        np.testing.assert_array_equal(part, full[2:])
+        one = np.asarray(seed_keys(load_config("spread", "happo", {"seeds": 1, "seed": base, "seed_offset": 4})))
+        np.testing.assert_array_equal(one, full[4:])
+    swept = load_config("spread", "happo", {"seeds": 2, "seed_offset": 1, "sweep": {"pem.beta": [0.0, 0.5]}})
+    seeds_1_2 = np.asarray(jax.random.split(jax.random.PRNGKey(0), 3))[1:]
+    np.testing.assert_array_equal(np.asarray(seed_keys(swept)), np.tile(seeds_1_2, (2, 1)))  # every point
 
 
 _SHARD_SCRIPT = r"""
