@@ -24,7 +24,7 @@ CONFIG_DIR = Path(__file__).parent / "configs"
 #: float hyperparameters that change neither shapes nor control flow: ``sweep`` may trace them
 SWEEPABLE = ("clip", "entropy_coef", "gamma", "gae_lambda", "actor_lr", "critic_lr", "adam_eps", "max_grad_norm",
              "huber_delta", "value_loss_coef", "kl_threshold", "backtrack_coeff", "accept_ratio", "cg_damping",
-             "polyak", "reward_scale", "td_huber_delta", "q_adam_eps", "q_weight_decay",
+             "polyak", "reward_scale", "td_huber_delta", "q_adam_eps", "q_weight_decay", "target_softmax_beta",
              "expl_noise", "policy_noise", "noise_clip", "alpha_lr", "epsilon_finish",
              "pem.beta", "pem.beta0", "pem.coef")
 
@@ -149,6 +149,12 @@ class Config:
     #: DDQN / QMIX: copy the online networks into the targets every this many updates (a hard
     #: update, PyMARL's and JaxMARL's choice); 0 (the default) moves them by polyak every update
     target_update_every: int = 0
+    #: DDQN / QMIX: with beta > 0 each agent's next-state value in the target is the softmax
+    #: expectation ``sum_a softmax(beta Q_i(o'_i, .))_a Q'_i(o'_i, a)`` over its legal actions (online
+    #: values weigh, target values are weighed) instead of the target value of the online argmax;
+    #: a smaller beta leans less on the maximum (large beta: the double-Q target); 0 (the default)
+    #: is the double-Q target
+    target_softmax_beta: float = 0.0
     huber_delta: float = 10.0
     use_huber: bool = True
     value_clip: bool = True
@@ -477,6 +483,9 @@ def _validate_offpolicy(cfg: Config, env) -> None:
     if cfg.target_update_every and cfg.algo not in ("ddqn", "qmix"):
         _fail("target_update_every", cfg.target_update_every,
               f"applies to DDQN / QMIX only; {cfg.algo}'s targets follow polyak (set it to 0)")
+    if cfg.target_softmax_beta and cfg.algo not in ("ddqn", "qmix"):
+        _fail("target_softmax_beta", cfg.target_softmax_beta,
+              f"applies to DDQN / QMIX only; {cfg.algo} has no maximum in its target (set it to 0)")
     for key in ("warmup_steps", "epsilon_anneal_steps", "target_update_every"):
         if getattr(cfg, key) < 0:
             _fail(key, getattr(cfg, key), "must be an integer >= 0")
@@ -489,7 +498,7 @@ def _validate_offpolicy(cfg: Config, env) -> None:
     for key in ("polyak", "epsilon_start", "epsilon_finish"):
         if not 0 <= getattr(cfg, key) <= 1:
             _fail(key, getattr(cfg, key), "must lie in [0, 1]")
-    for key in ("expl_noise", "policy_noise", "noise_clip", "td_huber_delta", "q_weight_decay"):
+    for key in ("expl_noise", "policy_noise", "noise_clip", "td_huber_delta", "q_weight_decay", "target_softmax_beta"):
         if not (getattr(cfg, key) >= 0 and math.isfinite(getattr(cfg, key))):
             _fail(key, getattr(cfg, key), "must be a finite number >= 0")
     for key in ("alpha", "alpha_lr", "mixer_init_scale", "reward_scale", "q_adam_eps"):

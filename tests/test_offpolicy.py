@@ -220,6 +220,50 @@ def test_double_q_target_matches_numpy(delta):
     assert float(met["q_loss"]) == pytest.approx(loss, rel=1e-4)
 
 
+def test_softmax_target_matches_numpy_respects_the_action_mask_and_tends_to_double_q():
+    """``target_softmax_beta``: each agent's next value is sum_a softmax(beta Q_i(o', .))_a Q'_i(o', a)
+    over its legal actions (an action masked out gets no weight), against a numpy loop; a very
+    large beta gives the double-Q target's loss."""
+    mask = np.ones((3, 5), bool)
+    mask[0, 1] = mask[2, 4] = False                                 # two actions made illegal
+    losses = {}
+    for beta in (0.0, 2.0, 1e5):
+        cfg, fam = _family("ddqn", share_q_params=False, target_softmax_beta=beta)
+        q = fam.learner
+        q.amask = jnp.asarray(mask)
+        ls = q.init(jax.random.PRNGKey(0))
+        ls = {**ls, "target": jax.tree_util.tree_map(lambda v: v * 0.7, ls["params"])}
+        batch = _batch(fam, jax.random.PRNGKey(1))
+        _, met = jax.jit(q.update)(jax.random.PRNGKey(2), ls, jax.tree_util.tree_map(lambda v: v[None], batch))
+        losses[beta] = float(met["q_loss"])
+        if beta != 2.0:
+            continue
+        b, n = batch["obs"].shape[:2]
+        loss = 0.0
+        for i in range(n):
+            online = _np_mlp(_take(ls["params"]["q"], i), np.asarray(batch["next_obs"])[:, i])[:, mask[i]]
+            target = _np_mlp(_take(ls["target"]["q"], i), np.asarray(batch["next_obs"])[:, i])[:, mask[i]]
+            w = np.exp(beta * (online - online.max(1, keepdims=True)))
+            w /= w.sum(1, keepdims=True)
+            y = np.asarray(batch["reward"]) + cfg.gamma * (1 - np.asarray(batch["terminated"])) * (w * target).sum(1)
+            q_sa = _np_mlp(_take(ls["params"]["q"], i), np.asarray(batch["obs"])[:, i])[
+                np.arange(b), np.asarray(batch["action"])[:, i]]
+            loss += np.mean((q_sa - y) ** 2) / n
+        assert losses[beta] == pytest.approx(loss, rel=1e-4)
+    assert losses[1e5] == pytest.approx(losses[0.0], rel=1e-5) and abs(losses[2.0] - losses[0.0]) > 1e-3
+    # traced (as in a sweep), beta picks the same target: a select between the two
+    import dataclasses
+    from pemjax.algorithms.qlearning import QLearning
+
+    def traced(beta):
+        learner = QLearning(dataclasses.replace(cfg, target_softmax_beta=beta), fam.env, mix=False)
+        learner.amask = jnp.asarray(mask)
+        return learner.update(jax.random.PRNGKey(2), ls, jax.tree_util.tree_map(lambda v: v[None], batch))[1]["q_loss"]
+
+    for beta in (0.0, 2.0):
+        assert float(jax.jit(traced)(jnp.float32(beta))) == pytest.approx(losses[beta], rel=1e-6)
+
+
 def test_vdn_mixer_target_loss_and_diagnostics_match_numpy():
     """``mixer = "vdn"``: Q_tot = sum_i Q_i(o_i, a_i), the target r + gamma (1 - d) sum_i Q'_i(o'_i,
     argmax_a Q_i(o'_i, a)) (double Q per agent, then summed), the squared error's mean; the update's
@@ -580,6 +624,8 @@ def test_nan_guard_stops_an_off_policy_run_with_the_last_good_checkpoint(tmp_pat
     ({"algo": "ddqn", "env_kwargs": {"continuous": False}, "target_update_every": -1}, "target_update_every"),
     ({"algo": "ddqn", "env_kwargs": {"continuous": False}, "mixer": "vdn"}, "has no mixer"),
     ({"algo": "matd3", "target_update_every": 100}, "DDQN / QMIX only"),
+    ({"algo": "masac", "target_softmax_beta": 1.0}, "DDQN / QMIX only"),
+    ({"algo": "qmix", "env_kwargs": {"continuous": False}, "target_softmax_beta": -1.0}, "target_softmax_beta"),
 ])
 def test_bad_off_policy_configs_are_one_line_errors(over, needle):
     algo = over.pop("algo")

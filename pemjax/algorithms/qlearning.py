@@ -11,6 +11,12 @@ actions of heterogeneous agents) and, for environments that have them, the per-s
   [Q'_i(o'_i, argmax_a Q_i(o'_i, a))]_i)``; loss ``mse(Q_tot, y)``. The mixer has a target too.
   With ``mixer = "vdn"`` the mixer is the sum ``Q_tot = sum_i Q_i`` (VDN, Sunehag et al., 2018).
 
+With ``target_softmax_beta`` = beta > 0 the target's per-agent next value is the softmax
+expectation ``sum_a softmax(beta Q_i(o'_i, .))_a Q'_i(o'_i, a)`` over the legal actions instead of
+``Q'_i(o'_i, argmax_a Q_i(o'_i, a))`` (the Boltzmann softmax operator of Song et al., 2019, per
+agent; Pan et al., 2021 use a joint-action form of it against QMIX's overestimation): it tends to the double-Q value as
+beta grows and to the uniform mean as beta falls, so it leans less on the maximum of noisy values.
+
 The targets follow the online networks by polyak (``(1 - polyak) target + polyak online`` after every
 update), or, with ``target_update_every`` = K > 0, are copied from them after every K-th update.
 
@@ -112,8 +118,16 @@ class QLearning:
         batch = jax.tree_util.tree_map(lambda v: v[0], batches)      # one batch per update
         target = ls["target"]
         # double Q: the online networks choose a', the target networks value it
-        a_next = jnp.argmax(self.values(ls["params"]["q"], batch["next_obs"], batch.get("next_avail")), axis=-1)
-        q_next = self._chosen(self.q_net.apply_all(target["q"], batch["next_obs"]), a_next)      # [B, N]
+        legal = self._legal(batch.get("next_avail"))
+        online_next = self.q_net.apply_all(ls["params"]["q"], batch["next_obs"])                   # [B, N, A]
+        target_next = self.q_net.apply_all(target["q"], batch["next_obs"])
+        a_next = jnp.argmax(D.masked_logits(online_next, legal), axis=-1)
+        q_next = self._chosen(target_next, a_next)                                                # [B, N]
+        beta = cfg.target_softmax_beta
+        if isinstance(beta, jax.Array) or beta > 0:   # traced in a sweep: a select
+            w = jax.nn.softmax(jnp.where(legal, beta * online_next, -jnp.inf), axis=-1)
+            soft = jnp.sum(jnp.where(legal, w * target_next, 0.0), axis=-1)
+            q_next = jnp.where(beta > 0, soft, q_next)
         not_done = 1.0 - batch["terminated"]
 
         if self.mix:
