@@ -14,8 +14,9 @@ actions of heterogeneous agents) and, for environments that have them, the per-s
 With ``target_softmax_beta`` = beta > 0 the target's per-agent next value is the softmax
 expectation ``sum_a softmax(beta Q_i(o'_i, .))_a Q'_i(o'_i, a)`` over the legal actions instead of
 ``Q'_i(o'_i, argmax_a Q_i(o'_i, a))`` (the Boltzmann softmax operator of Song et al., 2019, per
-agent; Pan et al., 2021 use a joint-action form of it against QMIX's overestimation): it tends to the double-Q value as
-beta grows and to the uniform mean as beta falls, so it leans less on the maximum of noisy values.
+agent; Pan et al., 2021 use a joint-action form of it against QMIX's overestimation): it tends to
+the double-Q value as beta grows and to the uniform mean as beta falls, so it leans less on the
+maximum of noisy values.
 
 The targets follow the online networks by polyak (``(1 - polyak) target + polyak online`` after every
 update), or, with ``target_update_every`` = K > 0, are copied from them after every K-th update.
