@@ -30,11 +30,14 @@ def _finals(ev: Dict[str, np.ndarray], rows) -> Dict[str, Any]:
 
 
 def summary(cfg: Config, ev: Dict[str, np.ndarray], steps_per_iteration: int, **timing: Any) -> Dict[str, Any]:
-    """The run's identity and final evaluation over seeds (``_finals``), followed by ``timing``
+    """The run's identity (``seed_offset`` too when it is not 0) and final evaluation over seeds
+    (``_finals``), followed by ``timing``
     (wall/compile/run seconds, ...). With a sweep the final evaluation is given per point, under
     ``sweep_points`` (``[{"point", "values", final_*...}]``), instead of over all runs."""
     head = {"env": cfg.env, "algo": cfg.algo, "seeds": cfg.seeds,
             "total_steps": cfg.num_iterations * steps_per_iteration}
+    if cfg.seed_offset:   # the per-seed lists are then seeds seed_offset, seed_offset + 1, ...
+        head["seed_offset"] = cfg.seed_offset
     if not cfg.sweep:
         finals = _finals(ev, slice(None))
         normalized = {k: finals.pop(k) for k in list(finals) if "normalized" in k or "win_rate" in k}

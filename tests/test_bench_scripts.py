@@ -256,6 +256,7 @@ def test_mpe_table1_tiny_run_resume_and_pem_comparison(tmp_path, monkeypatch, ca
     assert t1.main(part("p01", 2, 0)) == 0 and t1.main(part("p2", 1, 2)) == 0
     p2 = json.loads((tmp_path / "p2" / "mpe_table1_v2.json").read_text())
     assert p2["args"]["seed_offset"] == 2 and p2["runs"][0]["seed_offset"] == 2
+    assert json.loads((Path(p2["runs"][0]["run_dir"]) / "summary.json").read_text())["seed_offset"] == 2
     parts = [str(tmp_path / n / "mpe_table1_v2.json") for n in ("p2", "p01")]   # any order
     assert t1.main(["--merge", *parts, "--out", str(tmp_path / "merged")]) == 0
     merged = json.loads((tmp_path / "merged" / "mpe_table1_v2.json").read_text())
