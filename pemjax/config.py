@@ -480,12 +480,10 @@ def _validate_offpolicy(cfg: Config, env) -> None:
         _fail("mixer", cfg.mixer, "must be qmix (the monotonic hypernetwork mixer) or vdn (the sum)")
     if cfg.mixer != "qmix" and cfg.algo != "qmix":
         _fail("mixer", cfg.mixer, f"mixes QMIX's values only; {cfg.algo} has no mixer (use --algo qmix)")
-    if cfg.target_update_every and cfg.algo not in ("ddqn", "qmix"):
-        _fail("target_update_every", cfg.target_update_every,
-              f"applies to DDQN / QMIX only; {cfg.algo}'s targets follow polyak (set it to 0)")
-    if cfg.target_softmax_beta and cfg.algo not in ("ddqn", "qmix"):
-        _fail("target_softmax_beta", cfg.target_softmax_beta,
-              f"applies to DDQN / QMIX only; {cfg.algo} has no maximum in its target (set it to 0)")
+    for key, why in (("target_update_every", "'s targets follow polyak"),
+                     ("target_softmax_beta", " has no maximum in its target")):
+        if getattr(cfg, key) and cfg.algo not in ("ddqn", "qmix"):
+            _fail(key, getattr(cfg, key), f"applies to DDQN / QMIX only; {cfg.algo}{why} (set it to 0)")
     for key in ("warmup_steps", "epsilon_anneal_steps", "target_update_every"):
         if getattr(cfg, key) < 0:
             _fail(key, getattr(cfg, key), "must be an integer >= 0")
