@@ -383,11 +383,45 @@ def test_mpe_baselines_table_and_bad_input(tmp_path, capsys):
     rows = json.loads(out.read_text())["rows"]
     assert [(r["policy"], r["version"]) for r in rows] == [("random", "v2"), ("scripted", "v2")]
     assert "| spread | v2 | continuous | scripted |" in capsys.readouterr().out
-    for argv, needle in ((["--versions", "v4"], "unknown 'v4'"), (["--episodes", "1"], ">= 2")):
+    for argv, needle in ((["--versions", "v4"], "unknown 'v4'"), (["--episodes", "1"], ">= 2"),
+                         (["--optimum-iters", "-1"], "--optimum-iters -1 must be >= 0")):
         with pytest.raises(SystemExit):
             main(argv)
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("mpe baselines: error:") and needle in err[0], err
+
+
+def test_reference_optimal_plans_bound_the_scripted_policy():
+    """The optimal plans play team_returns' own episodes (a plan left at zero force scores what zero
+    actions score there), and their ordering follows from feasibility: the scripted talking policy
+    brakes at step 0, so it is a plan of the first-word problem; the first-word plan (step 0 held at
+    0) is a plan of the talking problem (step 0 shared by the three landmarks), whose mean over the
+    three landmarks is then at least as high; and every talking plan is a privileged plan."""
+    import jax.numpy as jnp
+
+    import envs
+    from envs.mpe.baselines import SCRIPTED, optimal_plan_returns, reference_optimal_returns, team_returns
+
+    env, key, n = envs.make("reference", version="v2", continuous=True), jax.random.PRNGKey(3), 6
+    still = team_returns(env, lambda k, obs: jnp.zeros((2, 15)), key, n)
+    np.testing.assert_array_equal(reference_optimal_returns(env, key, n, "talking", iters=2, lr=0.0), still)
+    scripted = team_returns(env, SCRIPTED["reference"](env), key, n)
+    ret = {m: reference_optimal_returns(env, key, n, m, iters=600) for m in ("privileged", "talking", "first_word")}
+    assert (ret["first_word"] >= scripted).all() and (ret["privileged"] >= ret["talking"] - 1e-3).all(), ret
+    assert (ret["privileged"] - ret["first_word"]).mean() > 0.1  # knowing the goal at step 0 is worth something
+    assert (ret["privileged"] > still + 10).all()
+    # the talking optimum is the best mean over the landmarks an agent may have: set both agents'
+    # landmark to each of the three in turn and compare the means with the first-word plans'
+    states = jax.vmap(lambda k: env.reset(jax.random.split(k)[0])[1])(jax.random.split(key, n))
+    each = jax.tree.map(lambda *x: jnp.concatenate(x), *[states.replace(goal=jnp.full_like(states.goal, g)) for g in range(3)])
+    means = {m: optimal_plan_returns(env, each, m, iters=600).reshape(3, n).mean(0) for m in ret}
+    assert (means["privileged"] >= means["talking"] - 1e-3).all() and (means["talking"] >= means["first_word"] - 1e-3).all(), means
+    # not knowing the landmark at step 0 costs something, and so does not moving at all then
+    assert (means["privileged"] - means["talking"]).mean() > 0.05 and (means["talking"] - means["first_word"]).mean() > 0.05, means
+    for bad, needle in (({"env": envs.make("spread", version="v2")}, "continuous reference"),
+                        ({"mode": "oracle"}, "mode must be one of"), ({"iters": 0}, "iters must be >= 1")):
+        with pytest.raises(ValueError, match=needle):
+            optimal_plan_returns(**{"env": env, "states": states, **bad})
 
 
 @pytest.mark.slow

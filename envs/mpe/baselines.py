@@ -1,13 +1,21 @@
 """Random and scripted MPE baselines on both versions, the scale trained returns are read on:
 
     python -m envs.mpe.baselines [--envs spread,reference] [--versions v2,v3]
-        [--actions continuous,discrete] [--episodes 500] [--seed 0] [--out results.json]
+        [--actions continuous,discrete] [--episodes 500] [--seed 0] [--optimum-iters 3000]
+        [--out results.json]
 
 For every (env, version, action space) it plays ``--episodes`` fresh episodes of uniformly random
 actions and of the scripted policy (``envs.mpe.scripted``: spread's greedy landmark assignment,
 reference's talking policy) and prints the mean team return (sum over agents and the 25 steps,
 the scale of the paper's Table 1) with its 95% CI. v2 = PettingZoo 1.22's simple_*_v2 (what the
 paper ran), v3 = mpe2's simple_*_v3 (this project's default).
+
+On continuous reference it also plays, on the same episodes, the *optimal* force plans
+(``optimal_plan_returns``): ``optimal, privileged`` knows every goal from step 0, the best team
+return any policy can reach on those episodes; ``optimal, talking`` learns its goal from the
+partner's word, as every policy must (the best expected return of such a policy); ``optimal,
+first_word`` brakes at step 0 and plays the optimal plan from step 1 on, a return a talking policy
+that knows the time step can reach. ``--optimum-iters 0`` skips them.
 """
 from __future__ import annotations
 
@@ -15,9 +23,13 @@ import sys
 from typing import Dict, List, Optional
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
 
 import envs
+from envs.mpe import core
+from envs.mpe.reference import DIM_C, NUM_AGENTS, NUM_LANDMARKS
 from envs.mpe.scripted import reference_talking_policy, spread_greedy_policy
 from envs.wrappers import first_episodes
 
@@ -34,7 +46,89 @@ def team_returns(env, policy, key: jax.Array, episodes: int) -> np.ndarray:
     return np.asarray(r["team_return"], np.float64)
 
 
-def measure(names: List[str], versions: List[str], actions: List[str], episodes: int, seed: int) -> List[Dict]:
+OPTIMUM_MODES = ("privileged", "talking", "first_word")
+
+
+def reference_optimal_returns(env, key: jax.Array, episodes: int, mode: str = "privileged", iters: int = 3000,
+                              lr: float = 0.1) -> np.ndarray:
+    """Per-episode team return of the best force plans on continuous ``reference``, on the episodes
+    ``team_returns(env, ., key, episodes)`` plays (the same start states and goals); see
+    ``optimal_plan_returns`` for ``mode``, ``iters`` and ``lr``."""
+    states = jax.vmap(lambda k: env.reset(jax.random.split(k)[0])[1])(jax.random.split(key, episodes))
+    return optimal_plan_returns(env, states, mode, iters, lr)
+
+
+def optimal_plan_returns(env, states, mode: str = "privileged", iters: int = 3000, lr: float = 0.1) -> np.ndarray:
+    """Team return of the best open-loop force plans from each of the batched reference ``states``.
+
+    Reference's agents do not collide and have no speed limit, so positions are affine in the
+    forces, and the return ``-sum_t sum_i |partner position - goal landmark|`` is concave in them
+    over the box ``|u| <= sensitivity`` of each axis and splits into one term per agent: projected
+    Adam (learning rate ``lr`` decayed to 0 by a cosine schedule over ``iters`` steps) on a smoothed
+    return (``sqrt(d^2 + 1e-10)``, whose gradient exists at d = 0) finds the global optimum, and the
+    plan is scored by the environment's own ``step``. ``mode``:
+
+    - ``privileged``: each agent knows its landmark from step 0. The environment is deterministic,
+      so no policy, however informed, scores more on an episode.
+    - ``talking``: nothing an agent sees at step 0 tells its landmark (its partner's goal, which it
+      sees, is drawn independently; the word sent at step 0 arrives at step 1), so its step-0 force
+      is one plan for all three landmarks, chosen for their mean return; from step 1 it plays its
+      landmark's own optimal plan. The mean over episodes estimates the best expected return of any
+      policy that learns its goal from its partner (an upper bound, up to that estimate's CI).
+    - ``first_word``: the step-0 force is 0, then the optimal plan: a return a talking policy that
+      knows the time step reaches on every episode (the scripted one brakes at step 0 too)."""
+    if not env.continuous or env.name != "reference":
+        raise ValueError("optimal_plan_returns: needs the continuous reference env")
+    if mode not in OPTIMUM_MODES:
+        raise ValueError(f"optimal_plan_returns: mode must be one of {OPTIMUM_MODES}; got {mode!r}")
+    if iters < 1:
+        raise ValueError(f"optimal_plan_returns: iters must be >= 1; got {iters}")
+    steps, partner = env.max_steps, jnp.asarray(core.others_index(NUM_AGENTS)[:, 0])
+    landmarks = NUM_LANDMARKS if mode == "talking" else 1  # plans per agent, one per landmark it may have
+
+    def play(state, u, exact: bool):  # u: [steps, agents, 2] forces in units of the sensitivity
+        def body(s, u_t):
+            a = jnp.concatenate([core.force_to_continuous(u_t, env.version),
+                                 jnp.zeros((NUM_AGENTS, DIM_C), jnp.float32)], axis=1)
+            _, s, r, *_ = env.step(jax.random.PRNGKey(0), s, a)  # reference ignores the key
+            d2 = jnp.sum(jnp.square(s.p_pos[partner] - s.p_pos[NUM_AGENTS + s.goal]), axis=-1)
+            return s, jnp.sum(r) if exact else -jnp.sum(jnp.sqrt(d2 + 1e-10))
+
+        return jnp.sum(jax.lax.scan(body, state, u)[1])
+
+    def plans(p):  # [landmarks, steps, agents, 2], the step-0 force tied as the mode says
+        first, rest = p
+        if mode == "privileged":
+            return rest
+        return rest.at[:, 0].set(first if mode == "talking" else jnp.zeros_like(first))
+
+    def solve(state):
+        # agent j's landmark is goal[partner(j)]; the candidates: the true one, or each of the three
+        own = state.goal[partner]
+        cand = own[None] if mode != "talking" else jnp.repeat(jnp.arange(NUM_LANDMARKS)[:, None], NUM_AGENTS, 1)
+        cand_states = jax.vmap(lambda c: state.replace(goal=c[partner]))(cand)
+
+        def objective(p):
+            return -jnp.mean(jax.vmap(lambda s, u: play(s, u, exact=False))(cand_states, plans(p)))
+
+        opt = optax.adam(optax.cosine_decay_schedule(lr, iters))
+
+        def it(carry, _):
+            p, opt_state = carry
+            upd, opt_state = opt.update(jax.grad(objective)(p), opt_state, p)
+            return (jax.tree.map(lambda x: jnp.clip(x, -1.0, 1.0), optax.apply_updates(p, upd)), opt_state), None
+
+        p0 = (jnp.zeros((NUM_AGENTS, 2), jnp.float32), jnp.zeros((landmarks, steps, NUM_AGENTS, 2), jnp.float32))
+        (p, _), _ = jax.lax.scan(it, (p0, opt.init(p0)), None, iters)
+        pick = jnp.argmax(cand == own[None], axis=0)  # [agents]: the candidate that is agent j's true landmark
+        u = plans(p)[pick, :, jnp.arange(NUM_AGENTS)]  # [agents, steps, 2]
+        return play(state, jnp.swapaxes(u, 0, 1), exact=True)
+
+    return np.asarray(jax.device_get(jax.jit(jax.vmap(solve))(states)), np.float64)
+
+
+def measure(names: List[str], versions: List[str], actions: List[str], episodes: int, seed: int,
+            optimum_iters: int = 3000) -> List[Dict]:
     from pemjax.stats import mean_ci95
 
     rows = []
@@ -42,9 +136,14 @@ def measure(names: List[str], versions: List[str], actions: List[str], episodes:
         for version in versions:
             for act in actions:
                 env = envs.make(name, version=version, continuous=act == "continuous")
-                for policy, fn in (("random", lambda k, obs, env=env: env.sample_actions(k)),
-                                   ("scripted", SCRIPTED[name](env))):
-                    x = team_returns(env, fn, jax.random.PRNGKey(seed), episodes)
+                key = jax.random.PRNGKey(seed)
+                players = [("random", lambda env=env: team_returns(env, lambda k, obs: env.sample_actions(k), key, episodes)),
+                           ("scripted", lambda env=env: team_returns(env, SCRIPTED[name](env), key, episodes))]
+                if name == "reference" and act == "continuous" and optimum_iters > 0:
+                    players += [(f"optimal, {mode}", lambda env=env, mode=mode: reference_optimal_returns(
+                        env, key, episodes, mode, optimum_iters)) for mode in OPTIMUM_MODES]
+                for policy, play in players:
+                    x = play()
                     mean, ci = mean_ci95(x)
                     rows.append({"env": name, "version": version, "actions": act, "policy": policy,
                                  "episodes": episodes, "team_return_mean": float(mean),
@@ -71,6 +170,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--actions", default="continuous", help="comma-separated: continuous, discrete")
     p.add_argument("--episodes", type=int, default=500, help="episodes per policy (default 500)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--optimum-iters", type=int, default=3000,
+                   help="projected-Adam steps of reference's optimal plans (default 3000; 0 skips them)")
     p.add_argument("--out", default=None, help="also write the rows as JSON here")
     a = p.parse_args(argv)
     names = comma_list(a.envs, "--envs", tuple(SCRIPTED), fail)
@@ -78,11 +179,14 @@ def main(argv: Optional[List[str]] = None) -> int:
     actions = comma_list(a.actions, "--actions", ACTIONS, fail)
     if a.episodes < 2:
         fail(f"--episodes {a.episodes} must be >= 2 (for a CI)")
-    rows = measure(names, versions, actions, a.episodes, a.seed)
+    if a.optimum_iters < 0:
+        fail(f"--optimum-iters {a.optimum_iters} must be >= 0 (0 skips the optimal plans)")
+    rows = measure(names, versions, actions, a.episodes, a.seed, a.optimum_iters)
     print(table(rows))
     if a.out:
         write_json(a.out, {"args": {"envs": names, "versions": versions, "actions": actions,
-                                    "episodes": a.episodes, "seed": a.seed}, "rows": rows})
+                                    "episodes": a.episodes, "seed": a.seed, "optimum_iters": a.optimum_iters},
+                                    "rows": rows})
         print(f"wrote {a.out}")
     return 0
 
