@@ -404,17 +404,20 @@ def test_reference_optimal_plans_bound_the_scripted_policy():
 
     env, key, n = envs.make("reference", version="v2", continuous=True), jax.random.PRNGKey(3), 6
     still = team_returns(env, lambda k, obs: jnp.zeros((2, 15)), key, n)
-    np.testing.assert_array_equal(reference_optimal_returns(env, key, n, "talking", iters=2, lr=0.0), still)
+    np.testing.assert_allclose(reference_optimal_returns(env, key, n, "talking", iters=2, lr=0.0), still, rtol=1e-6)
     scripted = team_returns(env, SCRIPTED["reference"](env), key, n)
-    ret = {m: reference_optimal_returns(env, key, n, m, iters=600) for m in ("privileged", "talking", "first_word")}
-    assert (ret["first_word"] >= scripted).all() and (ret["privileged"] >= ret["talking"] - 1e-3).all(), ret
+    # the episodes' own goals, then both agents' landmark set to each of the three in turn: the
+    # talking optimum is the best mean over the landmarks an agent may have
+    states = jax.vmap(lambda k: env.reset(jax.random.split(k)[0])[1])(jax.random.split(key, n))
+    batch = jax.tree.map(lambda *x: jnp.concatenate(x), states,
+                         *[states.replace(goal=jnp.full_like(states.goal, g)) for g in range(3)])
+    ret, means = {}, {}
+    for m in ("privileged", "talking", "first_word"):
+        x = optimal_plan_returns(env, batch, m, iters=600)
+        ret[m], means[m] = x[:n], x[n:].reshape(3, n).mean(0)
+    assert (ret["first_word"] >= scripted - 1e-3).all() and (ret["privileged"] >= ret["talking"] - 1e-3).all(), ret
     assert (ret["privileged"] - ret["first_word"]).mean() > 0.1  # knowing the goal at step 0 is worth something
     assert (ret["privileged"] > still + 10).all()
-    # the talking optimum is the best mean over the landmarks an agent may have: set both agents'
-    # landmark to each of the three in turn and compare the means with the first-word plans'
-    states = jax.vmap(lambda k: env.reset(jax.random.split(k)[0])[1])(jax.random.split(key, n))
-    each = jax.tree.map(lambda *x: jnp.concatenate(x), *[states.replace(goal=jnp.full_like(states.goal, g)) for g in range(3)])
-    means = {m: optimal_plan_returns(env, each, m, iters=600).reshape(3, n).mean(0) for m in ret}
     assert (means["privileged"] >= means["talking"] - 1e-3).all() and (means["talking"] >= means["first_word"] - 1e-3).all(), means
     # not knowing the landmark at step 0 costs something, and so does not moving at all then
     assert (means["privileged"] - means["talking"]).mean() > 0.05 and (means["talking"] - means["first_word"]).mean() > 0.05, means

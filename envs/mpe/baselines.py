@@ -65,8 +65,10 @@ def optimal_plan_returns(env, states, mode: str = "privileged", iters: int = 300
     forces, and the return ``-sum_t sum_i |partner position - goal landmark|`` is concave in them
     over the box ``|u| <= sensitivity`` of each axis and splits into one term per agent: projected
     Adam (learning rate ``lr`` decayed to 0 by a cosine schedule over ``iters`` steps) on a smoothed
-    return (``sqrt(d^2 + 1e-10)``, whose gradient exists at d = 0) finds the global optimum, and the
-    plan is scored by the environment's own ``step``. ``mode``:
+    return (``sqrt(d^2 + 1e-10)``, whose gradient exists at d = 0) climbs to the global optimum, and
+    the plan is scored by the environment's own ``step``: each return is that of a feasible plan, at
+    most the optimum, and below it by what the optimiser has not converged (on 500 episodes, 3000
+    steps against 10,000: at most 0.01 in the mean). ``mode``:
 
     - ``privileged``: each agent knows its landmark from step 0. The environment is deterministic,
       so no policy, however informed, scores more on an episode.
