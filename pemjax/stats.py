@@ -64,13 +64,55 @@ def _resample(rng: np.random.Generator, x: np.ndarray) -> np.ndarray:
     return np.take_along_axis(x, idx, axis=0)
 
 
+def _iqm_batched(x: np.ndarray) -> np.ndarray:
+    """``iqm`` of each resample in ``[boot, runs, tasks]`` (the same partition and mean as
+    ``scipy.stats.trim_mean``, row by row)."""
+    flat = x.reshape(x.shape[0], -1)
+    n = flat.shape[1]
+    cut = int(0.25 * n)
+    return np.partition(flat, (cut, n - cut - 1), axis=1)[:, cut:n - cut].mean(axis=1)
+
+
+def _poi_batched(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``probability_of_improvement`` of each resample pair in ``[boot, runs, tasks]``."""
+    gt = (x[:, :, None, :] > y[:, None, :, :]).mean(axis=(1, 2))
+    eq = (x[:, :, None, :] == y[:, None, :, :]).mean(axis=(1, 2))
+    return np.mean(gt + 0.5 * eq, axis=1)
+
+
+#: statistics with a vectorized form over a leading resample axis (the bootstrap of any other
+#: statistic calls it once per resample)
+_BATCHED = {iqm: _iqm_batched, probability_of_improvement: _poi_batched}
+#: resampled score entries per vectorized block (bounds the temporaries of ``_poi_batched``)
+_BLOCK_ENTRIES = 1 << 22
+
+
 def bootstrap_ci(statistic: Callable[..., float], *scores, n_boot: int = 2000, level: float = 0.95,
                  seed: int = 0) -> Tuple[float, float]:
     """Percentile CI of ``statistic(*scores)`` from ``n_boot`` stratified bootstrap resamples of
-    every score array (resampled independently of each other)."""
+    every score array (resampled independently of each other). ``iqm`` and
+    ``probability_of_improvement`` are evaluated on blocks of resamples at once; the resamples
+    (the same random draws, in the same order) and so the interval are those of the one-by-one
+    loop every other statistic takes."""
     arrays = [_runs_tasks(s) for s in scores]
+    if n_boot < 1:
+        raise ValueError(f"n_boot must be >= 1; got {n_boot}")
     rng = np.random.default_rng(seed)
-    values = np.array([statistic(*(_resample(rng, a) for a in arrays)) for _ in range(n_boot)])
+    batched = _BATCHED.get(statistic)
+    if batched is None:
+        values = np.array([statistic(*(_resample(rng, a) for a in arrays)) for _ in range(n_boot)])
+    else:
+        per = max(1, math.prod(a.size for a in arrays) * max(a.shape[0] for a in arrays))
+        block = max(1, min(n_boot, _BLOCK_ENTRIES // per))
+        values = np.empty(n_boot)
+        for start in range(0, n_boot, block):
+            stop = min(n_boot, start + block)
+            idx = [[] for _ in arrays]
+            for _ in range(start, stop):                 # draw order of the loop: resample, then array
+                for i, a in enumerate(arrays):
+                    idx[i].append(rng.integers(0, a.shape[0], size=a.shape))
+            values[start:stop] = batched(*(np.take_along_axis(a[None], np.stack(ix), axis=1)
+                                           for a, ix in zip(arrays, idx)))
     lo, hi = np.quantile(values, [(1 - level) / 2, (1 + level) / 2])
     return float(lo), float(hi)
 

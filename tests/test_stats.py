@@ -113,3 +113,22 @@ def test_bootstrap_cis_equal_the_enumerated_bootstrap_distribution(case):
     assert lo < hi
     got = ci(n_boot=20_000, seed=3)
     assert got == pytest.approx((lo, hi), abs=1e-9)
+
+
+@pytest.mark.parametrize("tasks", [1, 3])
+def test_vectorized_bootstraps_equal_the_one_by_one_loop(tasks, monkeypatch):
+    """``iqm`` and ``probability_of_improvement`` are bootstrapped on blocks of resamples; any other
+    statistic (here the same functions behind a lambda) one resample at a time. Same draws, same
+    values: the intervals are equal exactly, also when the blocks do not divide ``n_boot``."""
+    from pemjax import stats as st
+    rng = np.random.default_rng(7)
+    x, y = rng.normal(size=(7, tasks)).round(1), rng.normal(size=(5, tasks)).round(1)   # rounding: ties
+    loop_iqm = st.bootstrap_ci(lambda a: st.iqm(a), x, n_boot=301, seed=5)
+    loop_poi = st.bootstrap_ci(lambda a, b: st.probability_of_improvement(a, b), x, y, n_boot=301, seed=5)
+    assert st.bootstrap_ci(st.iqm, x, n_boot=301, seed=5) == loop_iqm
+    assert st.bootstrap_ci(st.probability_of_improvement, x, y, n_boot=301, seed=5) == loop_poi
+    monkeypatch.setattr(st, "_BLOCK_ENTRIES", 7 * 7 * tasks * 40)   # blocks of 40 (iqm), 8 or 2 (poi): remainders
+    assert st.bootstrap_ci(st.iqm, x, n_boot=301, seed=5) == loop_iqm
+    assert st.bootstrap_ci(st.probability_of_improvement, x, y, n_boot=301, seed=5) == loop_poi
+    with pytest.raises(ValueError, match="n_boot must be >= 1"):
+        st.bootstrap_ci(st.iqm, x, n_boot=0)
