@@ -53,24 +53,23 @@ def probability_of_improvement(x, y) -> float:
     x, y = _runs_tasks(x), _runs_tasks(y)
     if x.shape[1] != y.shape[1]:
         raise ValueError(f"x and y must have the same tasks; got {x.shape[1]} and {y.shape[1]}")
-    gt = (x[:, None, :] > y[None, :, :]).mean(axis=(0, 1))
-    eq = (x[:, None, :] == y[None, :, :]).mean(axis=(0, 1))
-    return float(np.mean(gt + 0.5 * eq))
+    return float(_poi_batched(x[None], y[None])[0])
+
+
+def _draw(rng: np.random.Generator, x: np.ndarray) -> np.ndarray:
+    """The run indices of one stratified resample of ``[runs, tasks]`` (each task's runs drawn with
+    replacement)."""
+    return rng.integers(0, x.shape[0], size=x.shape)
 
 
 def _resample(rng: np.random.Generator, x: np.ndarray) -> np.ndarray:
-    """One stratified resample of ``[runs, tasks]``: each task's runs drawn with replacement."""
-    idx = rng.integers(0, x.shape[0], size=x.shape)
-    return np.take_along_axis(x, idx, axis=0)
+    """One stratified resample of ``[runs, tasks]``."""
+    return np.take_along_axis(x, _draw(rng, x), axis=0)
 
 
 def _iqm_batched(x: np.ndarray) -> np.ndarray:
-    """``iqm`` of each resample in ``[boot, runs, tasks]`` (the same partition and mean as
-    ``scipy.stats.trim_mean``, row by row)."""
-    flat = x.reshape(x.shape[0], -1)
-    n = flat.shape[1]
-    cut = int(0.25 * n)
-    return np.partition(flat, (cut, n - cut - 1), axis=1)[:, cut:n - cut].mean(axis=1)
+    """``iqm`` of each resample in ``[boot, runs, tasks]``."""
+    return stats.trim_mean(x.reshape(x.shape[0], -1), 0.25, axis=1)
 
 
 def _poi_batched(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -102,7 +101,7 @@ def bootstrap_ci(statistic: Callable[..., float], *scores, n_boot: int = 2000, l
     if batched is None:
         values = np.array([statistic(*(_resample(rng, a) for a in arrays)) for _ in range(n_boot)])
     else:
-        per = max(1, math.prod(a.size for a in arrays) * max(a.shape[0] for a in arrays))
+        per = math.prod(a.size for a in arrays)     # >= a resample's temporaries (poi: n_x * n_y * tasks)
         block = max(1, min(n_boot, _BLOCK_ENTRIES // per))
         values = np.empty(n_boot)
         for start in range(0, n_boot, block):
@@ -110,7 +109,7 @@ def bootstrap_ci(statistic: Callable[..., float], *scores, n_boot: int = 2000, l
             idx = [[] for _ in arrays]
             for _ in range(start, stop):                 # draw order of the loop: resample, then array
                 for i, a in enumerate(arrays):
-                    idx[i].append(rng.integers(0, a.shape[0], size=a.shape))
+                    idx[i].append(_draw(rng, a))
             values[start:stop] = batched(*(np.take_along_axis(a[None], np.stack(ix), axis=1)
                                            for a, ix in zip(arrays, idx)))
     lo, hi = np.quantile(values, [(1 - level) / 2, (1 + level) / 2])

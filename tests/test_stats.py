@@ -127,7 +127,7 @@ def test_vectorized_bootstraps_equal_the_one_by_one_loop(tasks, monkeypatch):
     loop_poi = st.bootstrap_ci(lambda a, b: st.probability_of_improvement(a, b), x, y, n_boot=301, seed=5)
     assert st.bootstrap_ci(st.iqm, x, n_boot=301, seed=5) == loop_iqm
     assert st.bootstrap_ci(st.probability_of_improvement, x, y, n_boot=301, seed=5) == loop_poi
-    monkeypatch.setattr(st, "_BLOCK_ENTRIES", 7 * 7 * tasks * 40)   # blocks of 40 (iqm), 8 or 2 (poi): remainders
+    monkeypatch.setattr(st, "_BLOCK_ENTRIES", 7 * 7 * tasks * 40)   # blocks of 280 (iqm), 56 or 18 (poi): remainders
     assert st.bootstrap_ci(st.iqm, x, n_boot=301, seed=5) == loop_iqm
     assert st.bootstrap_ci(st.probability_of_improvement, x, y, n_boot=301, seed=5) == loop_poi
     with pytest.raises(ValueError, match="n_boot must be >= 1"):
