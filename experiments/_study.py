@@ -183,8 +183,8 @@ def previous_rows(path: Path, a: argparse.Namespace, fail: Callable[[str], None]
         old_args, rows = old["args"], list(old["runs"])
     except (ValueError, KeyError, TypeError) as e:
         fail(f"--resume: {path} is not a study result ({e}); move it away or drop --resume")
-    # a key an older result did not record had its default then (seed_offset: 0)
-    old_args = {"seed_offset": 0, **old_args}
+    # a key an older result did not record had its default then (seed_offset: 0, the mean entropy)
+    old_args = {"seed_offset": 0, "entropy_measure": "mean", **old_args}
     if any(old_args.get(k) != getattr(a, k) for k in keys):
         made = " ".join(f"--{k.replace('_', '-')} {old_args.get(k)}" for k in keys)
         fail(f"--resume: {path} was made with {made}, not {' / '.join(str(getattr(a, k)) for k in keys)}; "

@@ -19,7 +19,7 @@ bands, one panel per env (the paper's Fig. 1).
     python experiments/mpe_table1.py [--steps 2e6] [--seeds 8] [--envs spread,reference]
         [--algos mappo,happo,pem_happo,haa2c,pem_haa2c,hatrpo,matd3,hatd3,pem_hatrpo,pem_mappo,masac
                  (the default: the paper's rows, then the registry's other continuous-action algorithms)]
-        [--mpe-version v2|v3] [--resume] [--seed-offset 0]
+        [--mpe-version v2|v3] [--entropy-measure mean|minibatch_sum] [--resume] [--seed-offset 0]
         [--out experiments/results] [--runs runs/mpe_table1] [--no-progress]
     python experiments/mpe_table1.py --merge A/mpe_table1_v2.json B/mpe_table1_v2.json --out DIR
 
@@ -27,7 +27,9 @@ Writes ``mpe_table1_<version>.json`` / ``.png`` into ``--out``. A long study can
 ``--seed-offset K`` trains seeds K .. K+seeds-1, exactly the keys those seeds have in one larger call
 (each part with its own ``--out``), and ``--merge`` joins the parts' cells into one table (per-seed
 curves in seed order, the statistics over all seeds, ``wall s`` the parts' sum); seeds may not repeat
-within a cell.
+within a cell. ``--entropy-measure minibatch_sum`` trains every cell with HARL's continuous-action
+entropy term as it was before its 2024-10 fix (the sum over the minibatch, ``Config.entropy_measure``);
+a study, its resume and its merges are in one regime.
 """
 from __future__ import annotations
 
@@ -45,7 +47,7 @@ import _study  # the sibling module: this script's directory is first on sys.pat
 if __name__ == "__main__":
     _study.single_threaded_eigen()
 
-from pemjax.algorithms import algos_for  # noqa: E402
+from pemjax.algorithms import algos_for, family_of  # noqa: E402
 from pemjax.atomic import write_json  # noqa: E402
 from pemjax.cliutil import OneLineParser, failer  # noqa: E402
 from pemjax.config import load_config  # noqa: E402
@@ -79,9 +81,12 @@ def parse_args(argv=None):
     _study.add_common_arguments(p, "mpe_table1", DEFAULT_STEPS, ENVS, ENVS, DEFAULT_ALGOS, default_seeds=8)
     p.add_argument("--mpe-version", choices=("v2", "v3"), default="v2",
                    help="v2 (PettingZoo 1.22, the paper's tasks, default) or v3 (mpe2, this project's default env)")
+    p.add_argument("--entropy-measure", choices=("mean", "minibatch_sum"), default="mean",
+                   help="the on-policy entropy term: the per-sample mean (default) or HARL's pre-fix sum over the "
+                        "minibatch (config key entropy_measure)")
     p.add_argument("--resume", action="store_true",
                    help="keep the cells already in --out's mpe_table1_<version>.json (same --steps, --seeds, "
-                        "--seed-offset and --mpe-version) and run only the others")
+                        "--seed-offset, --mpe-version and --entropy-measure) and run only the others")
     p.add_argument("--seed-offset", type=int, default=0,
                    help="train seeds OFFSET .. OFFSET+seeds-1 (default 0): the same seeds a larger call trains, so "
                         "a study's seeds can be run in parts (each with its own --out) and joined with --merge")
@@ -97,14 +102,20 @@ def parse_args(argv=None):
     if a.merge:
         merge_sources(a)
     else:
-        _study.make_configs(a, lambda e, al, st, se: config_for(e, al, st, se, a.mpe_version, a.seed_offset), fail)
+        _study.make_configs(a, lambda e, al, st, se: config_for(e, al, st, se, a.mpe_version, a.seed_offset,
+                                                                entropy_measure=a.entropy_measure), fail)
     return a
 
 
-def config_for(env: str, algo: str, steps: int, seeds: int, version: str = "v2", seed_offset: int = 0):
-    # HARL's MPE settings are the env files' defaults; only the budget, seeds and version are set here
-    return load_config(env, algo, {"total_steps": steps, "seeds": seeds, "seed_offset": seed_offset,
-                                   "env_kwargs": {"continuous": True, "version": version}})
+def config_for(env: str, algo: str, steps: int, seeds: int, version: str = "v2", seed_offset: int = 0,
+               entropy_measure: str = "mean"):
+    # HARL's MPE settings are the env files' defaults; only the budget, seeds, version and (for the
+    # on-policy family) the entropy measure are set here
+    over = {"total_steps": steps, "seeds": seeds, "seed_offset": seed_offset,
+            "env_kwargs": {"continuous": True, "version": version}}
+    if entropy_measure != "mean" and family_of(algo) == "onpolicy":
+        over["entropy_measure"] = entropy_measure
+    return load_config(env, algo, over)
 
 
 def cell_stats(row: Dict[str, Any]) -> Dict[str, Any]:
@@ -161,7 +172,7 @@ def plot_curves(rows: Sequence[Dict[str, Any]], version: str, path: Path) -> Non
 def result_json(a, rows, complete: bool) -> Dict[str, Any]:
     return {"complete": complete, "mpe_version": a.mpe_version,
             "args": {"steps": a.steps, "seeds": a.seeds, "seed_offset": a.seed_offset, "envs": a.envs,
-                     "algos": a.algos, "mpe_version": a.mpe_version},
+                     "algos": a.algos, "mpe_version": a.mpe_version, "entropy_measure": a.entropy_measure},
             "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count()},
             "xla_flags": os.environ.get("XLA_FLAGS", ""), "paper": PAPER,
             "config_note": "continuous actions, HARL's MPE settings (pemjax/configs/mpe.toml); Std = std over "
@@ -178,8 +189,12 @@ def merge_sources(a) -> None:
         try:
             res = json.loads(Path(path).read_text())
             version, runs, made = res["mpe_version"], res["runs"], res["args"]["steps"]
+            measure = res["args"].get("entropy_measure", "mean")   # older results: the mean
         except (OSError, ValueError, KeyError, TypeError) as e:
             fail(f"--merge: {path} is not an mpe_table1 result ({e}); give the mpe_table1_<version>.json files")
+        if measure != a.entropy_measure:
+            fail(f"--merge: {path} was trained with --entropy-measure {measure}, not {a.entropy_measure}; give "
+                 f"--entropy-measure {measure} (a merge is in one regime)")
         if version != a.mpe_version:
             fail(f"--merge: {path} is on MPE {version}, not --mpe-version {a.mpe_version}; give --mpe-version "
                  f"{version} or leave it out")
@@ -216,7 +231,8 @@ def main(argv=None) -> int:
         plot_curves(rows, a.mpe_version, png_path)
         print(f"wrote {json_path} and {png_path}")
         return 0
-    rows = (_study.previous_rows(json_path, a, fail, keys=("steps", "seeds", "seed_offset", "mpe_version"))
+    rows = (_study.previous_rows(json_path, a, fail,
+                                 keys=("steps", "seeds", "seed_offset", "mpe_version", "entropy_measure"))
             if a.resume else [])
 
     def run_cell(cfg):

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Tuple
 
 from pemjax.algorithms import ALGOS  # one definition each: the algorithm families' names
+from pemjax.algorithms.actor import ENTROPY_MEASURES  # the on-policy entropy measures
 from pemjax.pem import PEM_MODES, PEM_ROLES  # and the PEM module's modes and roles
 
 CONFIG_DIR = Path(__file__).parent / "configs"
@@ -74,6 +75,13 @@ class Config:
     critic_num_minibatch: int = 1
     clip: float = 0.2
     entropy_coef: float = 0.01
+    #: the on-policy family: how the entropy in the actor objective (the bonus, and PEM's input) is
+    #: measured over a minibatch: "mean" over its samples, or "minibatch_sum", HARL's continuous-
+    #: action term before its 2024-10 fix: the sum over the minibatch's samples (per agent; MAPPO's
+    #: shared actor: over agents x samples), so the bonus is entropy_coef x the minibatch size
+    #: (printed at start). Discrete actions keep the mean, as HARL's term did; logged entropies are
+    #: per-sample means either way
+    entropy_measure: str = "mean"
     gamma: float = 0.99
     gae_lambda: float = 0.95
     actor_lr: float = 5e-4
@@ -429,6 +437,8 @@ def validate(cfg: Config) -> Config:
             _fail(key, v, "must lie in [0, 1]")
     if not (cfg.entropy_coef >= 0 and math.isfinite(cfg.entropy_coef)):
         _fail("entropy_coef", cfg.entropy_coef, "must be a finite number >= 0")
+    if cfg.entropy_measure not in ENTROPY_MEASURES:
+        _fail("entropy_measure", cfg.entropy_measure, f"valid: {', '.join(ENTROPY_MEASURES)}")
     if not (cfg.value_loss_coef >= 0 and math.isfinite(cfg.value_loss_coef)):
         _fail("value_loss_coef", cfg.value_loss_coef, "must be a finite number >= 0")
     if cfg.checkpoint_every is not None and (cfg.checkpoint_every < 0 or cfg.checkpoint_every % cfg.eval_every):
@@ -472,6 +482,9 @@ def _validate_offpolicy(cfg: Config, env) -> None:
                                 + (" (drop --discrete)" if needs == "continuous" else " (add --discrete)"))
     if cfg.pem.mode != "off":
         _fail("pem.mode", cfg.pem.mode, f"{cfg.algo} has no PEM variant: use off")
+    if cfg.entropy_measure != "mean":
+        _fail("entropy_measure", cfg.entropy_measure, f"measures the on-policy family's entropy term; {cfg.algo} "
+                                                      f"has none (use mean)")
     for key in ("buffer_size", "replay_batch_size", "train_interval", "update_per_train", "policy_freq",
                 "mixer_embed", "hypernet_hidden"):
         if getattr(cfg, key) < 1:

@@ -124,6 +124,9 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
                     wrap_step=wrap_step, family=family)
     chunks = CompiledChunks(engine, run_sharding(cfg))   # env, networks, validation: fails before any file
     check_memory(cfg, jax.eval_shape(chunks.init, seed_keys(cfg)))
+    if main:
+        for line in getattr(engine.algo, "notes", ()):   # e.g. what entropy_measure does to the bonus
+            print(line, file=sys.stderr)
     if run_dir is None and out_root is not None:
         run_dir = new_run_dir(out_root, cfg) if main else None
         if distributed:   # process 0's name for it, absolute: the other processes may start elsewhere

@@ -55,6 +55,7 @@ def _load(rel: str):
     ("experiments/mpe_table1.py", ["--mpe-version", "v1"], "invalid choice"),
     ("experiments/mpe_table1.py", ["--seeds", "0"], "positive"),
     ("experiments/mpe_table1.py", ["--seed-offset", "-1"], ">= 0"),
+    ("experiments/mpe_table1.py", ["--entropy-measure", "sum"], "invalid choice"),
     ("experiments/mpe_table1.py", ["--merge", "a.json", "--resume"], "drop one"),
     ("experiments/mpe_table1.py", ["--merge", "/nonexistent.json"], "not an mpe_table1 result"),
     ("experiments/pem_ablation.py", ["--modes", "off,loud"], "unknown 'loud'"),
@@ -212,8 +213,8 @@ def test_mpe_table1_tiny_run_resume_and_pem_comparison(tmp_path, monkeypatch, ca
     t1 = _load("experiments/mpe_table1.py")
     real = t1.config_for
 
-    def tiny(env, algo, steps, seeds, version="v2", seed_offset=0):
-        cfg = real(env, algo, steps, seeds, version, seed_offset)
+    def tiny(env, algo, steps, seeds, version="v2", seed_offset=0, entropy_measure="mean"):
+        cfg = real(env, algo, steps, seeds, version, seed_offset, entropy_measure)
         return dataclasses.replace(cfg, num_envs=2, rollout_len=8, hidden=(8,), eval_episodes=2, eval_every=1)
 
     monkeypatch.setattr(t1, "config_for", tiny)
@@ -246,6 +247,13 @@ def test_mpe_table1_tiny_run_resume_and_pem_comparison(tmp_path, monkeypatch, ca
     with pytest.raises(SystemExit):
         t1.main([a if a != "32" else "64" for a in argv] + ["--resume"])
     assert "was made with --steps 32 --seeds 3 --seed-offset 0 --mpe-version v2" in capsys.readouterr().err
+    with pytest.raises(SystemExit):   # the other entropy regime is another study
+        t1.main(argv + ["--resume", "--entropy-measure", "minibatch_sum"])
+    assert "--entropy-measure mean" in capsys.readouterr().err
+    assert res["args"]["entropy_measure"] == "mean"
+    summed = real("spread", "happo", 32, 1, entropy_measure="minibatch_sum")
+    assert summed.entropy_measure == "minibatch_sum"
+    assert real("spread", "matd3", 32, 1, entropy_measure="minibatch_sum").entropy_measure == "mean"
     # the same three HAPPO seeds trained in two parts (seeds 0-1, then seed 2 alone) and merged are
     # the three-seed call's seeds: per-seed curves equal (up to float rounding of the batched ops)
     def part(name, seeds, offset):
@@ -271,6 +279,9 @@ def test_mpe_table1_tiny_run_resume_and_pem_comparison(tmp_path, monkeypatch, ca
     with pytest.raises(SystemExit):
         t1.main(["--merge", parts[0], str(tmp_path / "res" / "mpe_table1_v2.json"), "--out", str(tmp_path / "m2")])
     assert "spread / happo has seed(s) [2] twice" in capsys.readouterr().err
+    with pytest.raises(SystemExit):   # parts of the other entropy regime are not merged
+        t1.main(["--merge", *parts, "--entropy-measure", "minibatch_sum", "--out", str(tmp_path / "m2")])
+    assert "was trained with --entropy-measure mean, not minibatch_sum" in capsys.readouterr().err
     assert not (tmp_path / "m2").exists()
 
 

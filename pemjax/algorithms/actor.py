@@ -4,6 +4,13 @@ Both run ``ppo_epoch`` epochs x ``num_minibatch`` minibatches of gradient steps;
 channel goes through PEM (``pem.mode``): ``off``/``scalar`` add a scalar term to the objective,
 ``gradient`` filters the entropy gradient with positive-negative momentum before the optimizer.
 Each agent's PEM clock advances only on that agent's own gradient steps.
+
+The entropy that enters the objective (the bonus and PEM's input) is the per-sample mean over the
+minibatch (``entropy_measure = "mean"``), or, with ``"minibatch_sum"`` and continuous actions, the
+sum over the minibatch's samples (per agent; over agents x samples for MAPPO's shared actor):
+HARL's continuous-action term before its 2024-10 fix, whose ``(B,) * (B, 1)`` broadcast with the
+active masks summed the per-sample entropies instead of averaging them. Both are the mean times a
+static factor (``entropy_scale``); logged entropies are per-sample means either way.
 """
 from __future__ import annotations
 
@@ -18,6 +25,36 @@ from pemjax import pem as P
 from pemjax.algorithms.losses import OBJECTIVES
 from pemjax.algorithms.minibatch import shuffled_minibatches
 from pemjax.rollout import ActorSet
+
+#: how the objective's entropy is measured over a minibatch (``Config.entropy_measure``)
+ENTROPY_MEASURES = ("mean", "minibatch_sum")
+
+
+def entropy_scale(measure: str, actors: ActorSet, samples: int) -> float:
+    """The factor from the per-sample mean entropy to the objective's entropy: 1 for ``mean`` and
+    for discrete actions (HARL's discrete term was a mean), else the samples the sum runs over:
+    ``samples`` per agent, times the agents for a shared actor."""
+    if measure not in ENTROPY_MEASURES:
+        raise ValueError(f"entropy_measure={measure!r}; valid: {', '.join(ENTROPY_MEASURES)}")
+    if measure == "mean" or not actors.policy.continuous:
+        return 1.0
+    return float(samples * (actors.num_agents if actors.shared else 1))
+
+
+def measured_entropy(h, scale: float):
+    """The objective's entropy from the per-sample mean ``h`` (no multiply for ``mean``: bitwise as before)."""
+    return h if scale == 1.0 else scale * h
+
+
+def entropy_note(measure: str, scale: float, entropy_coef: float, pem_on: bool) -> str | None:
+    """One start-up line saying what ``minibatch_sum`` does to the entropy term (None for ``mean``)."""
+    if measure == "mean":
+        return None
+    if scale == 1.0:
+        return "entropy_measure minibatch_sum: discrete actions keep the per-sample mean (as HARL's term did)"
+    return (f"entropy_measure minibatch_sum: the objective's entropy is summed over {scale:,.0f} samples per "
+            f"minibatch{' (the input of PEM too)' if pem_on else ''}; effective entropy_coef "
+            f"{entropy_coef:g} x {scale:,.0f} = {entropy_coef * scale:g}")
 
 
 @dataclass(frozen=True)
@@ -34,13 +71,16 @@ class ActorUpdate:
     pem_beta: float
     pem_beta0: Any
     pem_coef: float
+    #: the objective's entropy = this x the minibatch's per-sample mean (``entropy_scale``)
+    entropy_scale: float = 1.0
 
     @classmethod
     def from_config(cls, cfg, actors: ActorSet, tx):
         return cls(actors=actors, tx=tx, objective=OBJECTIVES[cfg.algo_base], clip=cfg.clip,
                    ppo_epoch=cfg.ppo_epoch, num_minibatch=cfg.num_minibatch, entropy_coef=cfg.entropy_coef,
                    pem_mode=cfg.pem.mode, pem_roles=cfg.pem.roles, pem_beta=cfg.pem.beta,
-                   pem_beta0=cfg.pem.beta0, pem_coef=cfg.pem.coef)
+                   pem_beta0=cfg.pem.beta0, pem_coef=cfg.pem.coef,
+                   entropy_scale=entropy_scale(cfg.entropy_measure, actors, cfg.batch_size // cfg.num_minibatch))
 
     # ---- PEM state ---------------------------------------------------------------------------
     @property
@@ -63,20 +103,22 @@ class ActorUpdate:
 
     # ---- one gradient step ---------------------------------------------------------------------
     def _step(self, params, opt_state, pem_state, objective_fn):
-        """``objective_fn(params) -> (L_clip, H, aux)`` with ``H`` shaped like the scalar PEM state."""
+        """``objective_fn(params) -> (L_clip, H, aux)`` with ``H`` (per-sample means) shaped like the
+        scalar PEM state; the objective's entropy is ``entropy_scale * H``."""
+        scale = self.entropy_scale
         if self.pem_mode == "gradient":
             (l_clip, h, aux), vjp = jax.vjp(objective_fn, params)
             zero_l, zero_h = jnp.zeros_like(l_clip), jnp.zeros_like(h)
             g_clip = vjp((jnp.ones_like(l_clip), zero_h, jax.tree_util.tree_map(jnp.zeros_like, aux)))[0]
             # mean over agents of H (one state for a shared actor, H is that agent's for sequential)
-            g_ent = vjp((zero_l, jnp.full_like(h, 1.0 / h.size), jax.tree_util.tree_map(jnp.zeros_like, aux)))[0]
+            g_ent = vjp((zero_l, jnp.full_like(h, scale / h.size), jax.tree_util.tree_map(jnp.zeros_like, aux)))[0]
             ascent, pem_state = P.combine_pem_gradient(g_clip, g_ent, pem_state, self.pem_tx)
             grads = jax.tree_util.tree_map(jnp.negative, ascent)
             term = jnp.zeros(())
         else:
             def loss(p):
                 l_clip, h, aux = objective_fn(p)
-                term, new_state = self._entropy_term(pem_state, h)
+                term, new_state = self._entropy_term(pem_state, measured_entropy(h, scale))
                 return -(l_clip + jnp.mean(term)), (l_clip, h, aux, jnp.mean(term), new_state)
 
             grads, (l_clip, h, aux, term, pem_state) = jax.grad(loss, has_aux=True)(params)

@@ -27,6 +27,9 @@ and two static attributes:
   ``export(state)``). Metrics that may legitimately be NaN (``train_return`` when no episode ended)
   are not listed.
 
+and, optionally, ``notes``: a tuple of lines the runner prints at start (what a setting does, e.g.
+the on-policy family's effective entropy coefficient under ``entropy_measure = "minibatch_sum"``).
+
 The engine adds ``iteration`` and ``env_steps`` to every iteration's metrics and owns everything
 generic: the scans over iterations, evaluation, seed vmapping and sharding, chunking, checkpoints
 (the whole ``state``), metrics transfer and the NaN guard. A new family (e.g. an off-policy one with

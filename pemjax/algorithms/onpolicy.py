@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import optax
 
 from pemjax import valuenorm as VN
-from pemjax.algorithms.actor import ActorUpdate
+from pemjax.algorithms.actor import ActorUpdate, entropy_note
 from pemjax.algorithms.critic import CriticUpdate
 from pemjax.algorithms.trpo import TrustRegionUpdate
 from pemjax.networks import Actor, Critic, Policy
@@ -69,6 +69,10 @@ class OnPolicy:
             self.actor_update = ActorUpdate.from_config(cfg, self.actors, self.actor_tx)
         self.critic_update = CriticUpdate.from_config(cfg, self.critic, self.critic_tx)
         self.steps_per_iteration = cfg.batch_size
+        note = entropy_note(cfg.entropy_measure, self.actor_update.entropy_scale, cfg.entropy_coef,
+                            cfg.pem.mode != "off")
+        #: lines the runner prints at start
+        self.notes = (note,) if note else ()
 
     def init(self, key) -> TrainState:
         cfg, env = self.cfg, self.env

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
 from pemjax import pem as P
+from pemjax.algorithms.actor import entropy_scale, measured_entropy
 from pemjax.rollout import ActorSet
 
 Array = jax.Array
@@ -146,13 +147,17 @@ class TrustRegionUpdate:
     pem_roles: str
     pem_beta: float
     pem_coef: float
+    #: the objective's entropy = this x the batch's per-sample mean (``actor.entropy_scale``; the
+    #: step sees the whole batch)
+    entropy_scale: float = 1.0
 
     @classmethod
     def from_config(cls, cfg, actors: ActorSet):
         return cls(actors=actors, kl_threshold=cfg.kl_threshold, ls_step=cfg.ls_step,
                    backtrack_coeff=cfg.backtrack_coeff, accept_ratio=cfg.accept_ratio, cg_iters=cfg.cg_iters,
                    cg_damping=cfg.cg_damping, cg_residual_tol=cfg.cg_residual_tol, entropy_coef=cfg.entropy_coef,
-                   pem_mode=cfg.pem.mode, pem_roles=cfg.pem.roles, pem_beta=cfg.pem.beta, pem_coef=cfg.pem.coef)
+                   pem_mode=cfg.pem.mode, pem_roles=cfg.pem.roles, pem_beta=cfg.pem.beta, pem_coef=cfg.pem.coef,
+                   entropy_scale=entropy_scale(cfg.entropy_measure, actors, cfg.batch_size))
 
     def init_pem(self, actor_params):
         return P.pem_init((self.actors.num_agents,))
@@ -185,7 +190,8 @@ class TrustRegionUpdate:
             def objective(flat):
                 out, std = dist(flat)
                 ratio = jnp.exp(policy.log_prob(a_i, out, std, am) - lp_i)
-                term, _ = P.entropy_term(s_i, jnp.mean(policy.entropy(out, std, am)), mode=self.pem_mode,
+                h = measured_entropy(jnp.mean(policy.entropy(out, std, am)), self.entropy_scale)
+                term, _ = P.entropy_term(s_i, h, mode=self.pem_mode,
                                          beta=self.pem_beta, c_entropy=self.entropy_coef, roles=self.pem_roles,
                                          coef=self.pem_coef)
                 return jnp.mean(factor * ratio * adv) + term
@@ -200,8 +206,9 @@ class TrustRegionUpdate:
                                           backtrack_coeff=self.backtrack_coeff, accept_ratio=self.accept_ratio,
                                           fvp=gauss_newton_fvp(dist, output_kl, flat0, self.cg_damping))
             h0 = entropy(flat0)
-            term0, s_i = P.entropy_term(s_i, h0, mode=self.pem_mode, beta=self.pem_beta, c_entropy=self.entropy_coef,
-                                        roles=self.pem_roles, coef=self.pem_coef)
+            term0, s_i = P.entropy_term(s_i, measured_entropy(h0, self.entropy_scale), mode=self.pem_mode,
+                                        beta=self.pem_beta, c_entropy=self.entropy_coef, roles=self.pem_roles,
+                                        coef=self.pem_coef)
             p_i = unravel(flat)
             out, std = policy.apply(p_i, x_i, im)
             factor = jax.lax.stop_gradient(factor * jnp.exp(policy.log_prob(a_i, out, std, am) - lp_i))
