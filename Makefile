@@ -16,12 +16,13 @@ SEEDS ?= 4
 STEPS ?=
 TRAIN_ARGS ?=
 
-.PHONY: setup setup-brax setup-pz122 test test-slow train resume bench-env bench-mamujoco bench-train bench-sweep bench-distributed render clean help
+.PHONY: setup setup-brax setup-pz122 test test-integration test-slow train resume bench-env bench-mamujoco bench-train bench-sweep bench-distributed render clean help
 
 help:
 	@echo "make train ENV=spread [ALGO=pem_happo SEEDS=4 STEPS=2000000]   train (creates .venv)"
 	@echo "make train ENV=halfcheetah_6x1                                  MA-MuJoCo on brax (installs the [brax] extra)"
 	@echo "make test                                                       fast test suite"
+	@echo "make test-integration                                           multi-process and SIGKILL-chain tests"
 	@echo "make test-slow                                                  slow learning / parity tests"
 	@echo "make resume RUN=runs/<time>_<env>_<algo>                       continue a killed run"
 	@echo "make bench-env | bench-train | bench-mamujoco                   throughput benchmarks"
@@ -56,6 +57,10 @@ setup-pz122: $(PZ122)/.installed
 
 test: $(STAMP) $(PZ122)/.installed
 	$(PY) -m pytest
+
+# the tests that run their own CLI processes (two-process training, kill-and-resume chains): CI runs them too
+test-integration: $(STAMP)
+	$(PY) -m pytest -m integration -o addopts='-q --durations=10 -n 2 --dist loadfile'
 
 test-slow: $(STAMP) $(PZ122)/.installed
 	$(PY) -m pytest -m slow -o addopts='-q'

@@ -7,6 +7,10 @@ the final value's IQM with a stratified-bootstrap 95% CI, and the probability th
 value beats the first row's (Mann-Whitney over seed pairs) with its bootstrap CI. Runs of different
 environments (name or keywords) or different step budgets are refused: their numbers are not on
 one scale. ``--out`` also draws the curves, mean ± 95% CI bands.
+
+A second table is each row's reliability across time (``pemjax.stats``: dispersion, short-term and
+long-term risk of every seed's evaluation curve; larger = less reliable) as mean ± 95% CI over
+seeds, and its difference from the first row's with a bootstrap 95% CI.
 """
 from __future__ import annotations
 
@@ -17,7 +21,7 @@ from typing import Any, Dict, List, Optional, Sequence
 import numpy as np
 
 from pemjax.config import ConfigError, config_from_dict
-from pemjax.stats import iqm_ci, mean_ci95, probability_of_improvement_ci
+from pemjax.stats import RELIABILITY, bootstrap_ci, iqm_ci, mean_ci95, mean_difference, probability_of_improvement_ci
 
 
 def load_evals(run_dir: Path, metric: str) -> Dict[str, Any]:
@@ -91,8 +95,31 @@ def compare(run_dirs: Sequence[Path], metric: str = "eval_return", out: Optional
             poi = f"{p:.2f} [{plo:.2f}, {phi:.2f}]"
         lines.append(f"| {row['label']} | {row['algo']} | {len(final)} | {fm:.2f} ± {fc:.2f} | {cm:.2f} ± {cc:.2f} | "
                      f"{iqm:.2f} [{lo:.2f}, {hi:.2f}] | {poi} |")
+    lines += ["", reliability_table(rows)]
     if out is not None:
         plot(rows, metric, Path(out))
+    return "\n".join(lines)
+
+
+def reliability_table(rows: List[Dict[str, Any]]) -> str:
+    """Each row's reliability metrics over its seeds, and the difference from the first row's."""
+    names = list(RELIABILITY)
+    head = " | ".join(f"{n.replace('_', ' ')} (mean ± 95% CI) | Δ vs first row [95% CI]" for n in names)
+    lines = [f"| run | {head} |", "|---|" + "---|---|" * len(names)]
+    if rows[0]["curve"].shape[1] < 2:
+        return "reliability across time: needs >= 2 evaluations per run"
+    base = {n: f(rows[0]["curve"]) for n, f in RELIABILITY.items()}
+    for i, row in enumerate(rows):
+        cells = []
+        for n, f in RELIABILITY.items():
+            v = f(row["curve"])
+            m, c = mean_ci95(v)
+            if i == 0:
+                cells += [f"{m:.2f} ± {c:.2f}", "—"]
+            else:
+                lo, hi = bootstrap_ci(mean_difference, v, base[n])
+                cells += [f"{m:.2f} ± {c:.2f}", f"{mean_difference(v, base[n]):+.2f} [{lo:+.2f}, {hi:+.2f}]"]
+        lines.append(f"| {row['label']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

@@ -56,6 +56,7 @@ def _load(rel: str):
     ("experiments/mpe_table1.py", ["--seeds", "0"], "positive"),
     ("experiments/mpe_table1.py", ["--seed-offset", "-1"], ">= 0"),
     ("experiments/mpe_table1.py", ["--entropy-measure", "sum"], "invalid choice"),
+    ("experiments/pem_verdict.py", ["/nonexistent.json"], "is not an mpe_table1 result"),
     ("experiments/mpe_table1.py", ["--merge", "a.json", "--resume"], "drop one"),
     ("experiments/mpe_table1.py", ["--merge", "/nonexistent.json"], "not an mpe_table1 result"),
     ("experiments/pem_ablation.py", ["--modes", "off,loud"], "unknown 'loud'"),
@@ -535,3 +536,34 @@ def test_merge_rows_orders_seeds_and_refuses_mismatched_parts():
         with pytest.raises(SystemExit):
             study.merge_rows([("a", [row(None, [[-1.0, -6.0]])]), ("b", [other])], fail, "eval_return")
         assert needle in errors[-1] and len(errors[-1].splitlines()) == 1
+
+
+def test_pem_verdict_and_harl_crosscheck_on_results(tmp_path, capsys):
+    """The verdict's numbers are the stats module's on the result's per-seed finals and curves; the
+    HARL figure and table come from the committed results (nothing is trained)."""
+    from pemjax.stats import dispersion_across_time, welch_diff_ci
+    rng = np.random.default_rng(0)
+    steps = [100_000 * (i + 1) for i in range(20)]
+    curves = {a: (rng.normal(size=(6, 20)).cumsum(axis=1) - 90.0 + off).tolist()
+              for a, off in (("happo", 0.0), ("pem_happo", 2.0))}
+    res = {"mpe_version": "v2", "args": {"steps": 2_000_000, "entropy_measure": "minibatch_sum"},
+           "runs": [{"env": "spread", "algo": a, "steps_per_seed": 2_000_000, "curve_env_steps": steps,
+                     "curve_eval_return": c} for a, c in curves.items()]}
+    src = tmp_path / "mpe_table1_v2.json"
+    src.write_text(json.dumps(res))
+    v = _load("experiments/pem_verdict.py")
+    assert v.main([str(src), "--out", str(tmp_path / "v.json")]) == 0
+    out = capsys.readouterr().out
+    (c,) = json.loads((tmp_path / "v.json").read_text())["verdicts"][0]["comparisons"]
+    x, y = np.asarray(curves["pem_happo"])[:, -1], np.asarray(curves["happo"])[:, -1]
+    diff, ci = welch_diff_ci(x, y)
+    assert c["final_diff"] == pytest.approx(diff) and c["welch_ci95"] == pytest.approx(list(ci))
+    assert c["paper_gain"] == pytest.approx(-59.78 - -61.64)
+    d = dispersion_across_time(np.asarray(curves["pem_happo"])).mean() - dispersion_across_time(
+        np.asarray(curves["happo"])).mean()
+    assert c["reliability_diff"]["dispersion"]["diff"] == pytest.approx(d)
+    assert "2M steps, entropy minibatch_sum" in out and "| PEM+HAPPO vs HAPPO | spread | 6 + 6 |" in out
+    h = _load("experiments/harl_crosscheck.py")
+    assert h.main(["--out", str(tmp_path / "h.png")]) == 0
+    out = capsys.readouterr().out
+    assert "| 0.5M | HAPPO | 1: -91.5, 2: -98.5 |" in out and (tmp_path / "h.png").stat().st_size > 0

@@ -128,6 +128,7 @@ def runs(tmp_path_factory):
     return out
 
 
+@pytest.mark.integration
 def test_two_processes_equal_one(runs):
     one, two = runs["one"], runs["two"]
     sa, sb = (json.loads((d / "summary.json").read_text()) for d in (one, two))
@@ -149,6 +150,7 @@ def test_two_processes_equal_one(runs):
             np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5, equal_nan=True, err_msg=key)
 
 
+@pytest.mark.integration
 def test_two_devices_of_one_process_equal_one(runs):
     """Seeds sharded over two local devices through every chunk (each chunk's output state is the
     next chunk's input, on the same sharding)."""
@@ -158,6 +160,7 @@ def test_two_devices_of_one_process_equal_one(runs):
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.integration
 def test_only_process_zero_writes_and_reports(runs, tmp_path):
     two = runs["two"]
     assert sorted(p.name for p in two.parent.iterdir()) == [two.name]      # one run directory
@@ -179,6 +182,7 @@ def test_only_process_zero_writes_and_reports(runs, tmp_path):
     assert ckpt.processes_of(two / "checkpoints", 6) == 2
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("victim", [0, 1])
 def test_killed_process_stops_the_other_with_one_line(runs, victim):
     k = runs["kill"][victim]
@@ -195,6 +199,7 @@ def test_killed_process_stops_the_other_with_one_line(runs, victim):
     assert k["ckpts"] == [2]
 
 
+@pytest.mark.integration
 def test_resume_needs_the_same_process_count_and_then_equals_uninterrupted(runs):
     stdout, stderr, rc = runs["resume_one"]
     assert rc == 2, stderr[-3000:]
@@ -209,6 +214,7 @@ def test_resume_needs_the_same_process_count_and_then_equals_uninterrupted(runs)
     assert sorted((r["iteration"], r["seed"]) for r in rows) == [(i, s) for i in range(1, 7) for s in range(4)]
 
 
+@pytest.mark.integration
 def test_runs_not_dividing_over_processes_is_one_line(tmp_path):
     res = _wait(_start_group(tmp_path / "x", tmp_path / "cache", 3))
     for rc, _, err in res:
@@ -217,6 +223,7 @@ def test_runs_not_dividing_over_processes_is_one_line(tmp_path):
     assert not (tmp_path / "x").exists() or not any((tmp_path / "x").iterdir())
 
 
+@pytest.mark.integration
 def test_a_process_failing_on_its_own_stops_the_others(tmp_path):
     """Process 0 cannot create the run directory (``--out`` is a file): it exits at once with its
     own error, and process 1, waiting for the directory's name, stops with one line."""

@@ -89,6 +89,7 @@ def runs(tmp_path_factory):
     return out
 
 
+@pytest.mark.integration
 def test_killed_twice_and_resumed_is_bitwise_identical(runs):
     # the first kill left metrics of iterations 1-4 but only the iteration-2 checkpoint
     assert runs["after_kill_1"] == {"checkpoints": [2], "metric_iters": [1, 2, 3, 4]}
@@ -108,6 +109,7 @@ def test_killed_twice_and_resumed_is_bitwise_identical(runs):
     ckpt.verify(k / "checkpoints", 6)
 
 
+@pytest.mark.integration
 def test_two_processes_identical(runs):
     """Processes that compiled on their own (separate caches): the same config gives the same files
     (the kill chain's are its resumed end state, equal to the uninterrupted run's)."""
@@ -118,6 +120,7 @@ def test_two_processes_identical(runs):
         assert (a / f).read_text() == (b / f).read_text()
 
 
+@pytest.mark.integration
 def test_cli_writes_run_directory(runs):
     """The uninterrupted CLI run: its last stdout line and every file of its run directory."""
     last = runs["a_stdout"].strip().splitlines()[-1]
@@ -157,6 +160,7 @@ def _largest_file(d: Path) -> Path:
     return max((p for p in d.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("damage,needle", [
     ("truncate", "corrupt"),
     ("flip", "corrupt"),
@@ -193,6 +197,7 @@ def test_damaged_run_directory_one_line_error_nothing_changed(runs, tmp_path, ca
     assert before == after   # nothing rewritten, nothing created
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("extra,needle", [
     (["--steps", "400"], "total_steps=400 differs"),
     (["--algo", "happo"], "algo='happo' differs"),
@@ -208,6 +213,7 @@ def test_resume_with_different_config_refused(runs, tmp_path, capsys, extra, nee
     assert before == {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
 
 
+@pytest.mark.integration
 def test_resume_agreeing_options_are_accepted_and_missing_dir_refused(runs, tmp_path, capsys):
     run = _copy(runs["snapshot"], tmp_path / "run")
     rc = cli_main(["train", "--resume", str(run), "--steps", "240", "--seeds", "2", "--print-config"])
@@ -309,6 +315,7 @@ def test_checkpoint_crash_before_manifest_keeps_previous(tmp_path, monkeypatch):
         ckpt.restore(tmp_path, 6, ckpt.abstract_like({"w": jnp.zeros((3, 3)), "k": state["k"]}))
 
 
+@pytest.mark.integration
 def test_resuming_a_finished_run_changes_nothing(runs, tmp_path, capsys):
     run = _copy(runs["k"], tmp_path / "done")
     params = (run / "params.msgpack").read_bytes()

@@ -132,3 +132,69 @@ def test_vectorized_bootstraps_equal_the_one_by_one_loop(tasks, monkeypatch):
     assert st.bootstrap_ci(st.probability_of_improvement, x, y, n_boot=301, seed=5) == loop_poi
     with pytest.raises(ValueError, match="n_boot must be >= 1"):
         st.bootstrap_ci(st.iqm, x, n_boot=0)
+
+
+def test_welch_ci_matches_scipys_welch_test():
+    from scipy import stats as S
+
+    from pemjax.stats import welch_diff_ci
+    rng = np.random.default_rng(4)
+    x, y = rng.normal(-80, 5, size=8), rng.normal(-82, 3, size=11)
+    diff, (lo, hi) = welch_diff_ci(x, y)
+    ref = S.ttest_ind(x, y, equal_var=False).confidence_interval(0.95)
+    assert diff == pytest.approx(x.mean() - y.mean())
+    assert (lo, hi) == pytest.approx((ref.low, ref.high), rel=1e-10)
+    with pytest.raises(ValueError, match=">= 2 values"):
+        welch_diff_ci(x[:1], y)
+
+
+def test_detectable_difference_has_the_power_it_claims():
+    """At the returned difference, simulated Welch tests (numpy draws, scipy's test) reject in 80%
+    of trials; with many runs it tends to (z_0.975 + z_0.8) x se; zero spread needs no difference."""
+    from scipy import stats as S
+
+    from pemjax.stats import detectable_difference
+    n_x, n_y, sd_x, sd_y = 8, 8, 5.0, 4.0
+    delta = detectable_difference(sd_x, sd_y, n_x, n_y)
+    rng = np.random.default_rng(0)
+    trials = 20_000
+    x = rng.normal(delta, sd_x, size=(trials, n_x))
+    y = rng.normal(0.0, sd_y, size=(trials, n_y))
+    power = np.mean(S.ttest_ind(x, y, axis=1, equal_var=False).pvalue < 0.05)
+    assert power == pytest.approx(0.8, abs=0.012)
+    se = math.sqrt(2 * 3.0 ** 2 / 5000)
+    assert detectable_difference(3.0, 3.0, 5000, 5000) == pytest.approx((1.959964 + 0.841621) * se, rel=1e-3)
+    assert detectable_difference(0.0, 0.0, 4, 4) == 0.0
+
+
+def test_seeds_for_half_width_is_the_smallest_group_that_reaches_it():
+    from scipy import stats as S
+
+    from pemjax.stats import seeds_for_half_width
+    half = lambda n, sd: S.t.ppf(0.975, 2 * n - 2) * sd * math.sqrt(2 / n)
+    n = seeds_for_half_width(5.5, 1.9)
+    assert half(n, 5.5) <= 1.9 < half(n - 1, 5.5)
+    assert seeds_for_half_width(1.0, 100.0) == 2
+
+
+def test_reliability_metrics_by_hand():
+    """Chan et al.'s dispersion across time (IQR of the differences), short-term risk (CVaR of the
+    drops) and long-term risk (CVaR of the drawdown), on curves worked out by hand."""
+    from pemjax.stats import RELIABILITY, dispersion_across_time, long_term_risk, short_term_risk
+    curve = np.array([0.0, 2.0, 1.0, 4.0, 3.0, 5.0])
+    # differences [2, -1, 3, -1, 2]: sorted [-1, -1, 2, 2, 3], quartiles -1 and 2
+    assert dispersion_across_time(curve).tolist() == [3.0]
+    # 5th percentile -1: the worst drops are the two -1s
+    assert short_term_risk(curve).tolist() == [1.0]
+    # median 2: the differences <= 2 are -1, -1, 2, 2 (mean 0.5)
+    assert short_term_risk(curve, alpha=0.5).tolist() == [-0.5]
+    # running best [0, 2, 2, 4, 4, 5], drawdown [0, 0, 1, 0, 1, 0]: the worst tail is the two 1s
+    assert long_term_risk(curve).tolist() == [1.0]
+    assert long_term_risk(curve, alpha=0.5) == pytest.approx([1 / 3])   # median 0: every drawdown
+    # a steadily rising run: no dispersion, no drawdown, its "drops" are gains
+    rising = np.array([[0.0, 1.0, 2.0, 3.0], [0.0, 2.0, 1.0, 4.0]])
+    assert dispersion_across_time(rising)[0] == 0.0 and long_term_risk(rising)[0] == 0.0
+    assert short_term_risk(rising)[0] == -1.0
+    assert [len(f(rising)) for f in RELIABILITY.values()] == [2, 2, 2]
+    with pytest.raises(ValueError, match=">= 2 evaluations"):
+        dispersion_across_time(np.zeros((3, 1)))

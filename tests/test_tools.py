@@ -115,9 +115,19 @@ def test_compare_table_figure_and_refusals(logged_run, tmp_path, capsys):
     assert cli_main(["compare", str(run), str(other_run), "--out", str(fig)]) == 0
     out = capsys.readouterr().out.splitlines()
     table = [l for l in out if l.startswith(f"| {run.name}") or l.startswith(f"| {other_run.name}")]
-    assert len(table) == 2 and table[0].endswith("| — |") and fig.stat().st_size > 0
+    assert len(table) == 4 and table[0].endswith("| — |") and fig.stat().st_size > 0
     finals = [r["eval_return"] for r in logged_run["rows"] if r["iteration"] == 20]
     assert f"{np.mean(finals):.2f} ±" in table[0]
+    # the reliability table: the first run's metrics over its seeds' curves, the other's difference
+    from pemjax.stats import RELIABILITY, mean_ci95
+    evals = sorted((r["seed"], r["iteration"], r["eval_return"]) for r in logged_run["rows"] if "eval_return" in r)
+    seeds = sorted({s for s, _, _ in evals})
+    curve = np.array([[v for s, _, v in evals if s == seed] for seed in seeds])
+    cells = table[2].split(" | ")
+    for k, f in enumerate(RELIABILITY.values()):
+        m, c = mean_ci95(f(curve))
+        assert cells[1 + 2 * k] == f"{m:.2f} ± {c:.2f}" and cells[2 + 2 * k].startswith("—")
+    assert table[3].count("[") == 3
     # another step budget or environment is refused, one line, exit 2
     bad = tmp_path / "bad"
     shutil.copytree(other_run, bad)

@@ -160,6 +160,7 @@ print(json.dumps({"devices": jax.device_count(), "sharded": len(keys.sharding.de
 """
 
 
+@pytest.mark.integration   # its own process with two emulated devices
 def test_seed_axis_sharded_across_devices_matches_single_device():
     over = json.dumps({**TINY, "seeds": 2, "total_steps": 40})
     procs = {}
