@@ -23,4 +23,14 @@ __all__ = [
     "pem_gradient",
     "pem_init",
     "pem_update",
+    "load_policy",
 ]
+
+
+def __getattr__(name):
+    # load_policy needs the config, the engine and the environments: imported on first use, so that
+    # ``from pemjax import pem_update`` stays light
+    if name == "load_policy":
+        from pemjax.policy import load_policy
+        return load_policy
+    raise AttributeError(f"module 'pemjax' has no attribute {name!r}")

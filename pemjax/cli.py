@@ -93,34 +93,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _render(args) -> int:
-    import json
-
-    import flax.serialization
     import jax
 
     from envs.render import render_episode, rollout_states
-    from pemjax.config import config_from_dict
-    from pemjax.train import Engine
+    from pemjax.policy import load_policy, read_run
 
     run = Path(args.run_dir)
-    try:
-        cfg = config_from_dict(json.loads((run / "config.json").read_text()))
-        raw = flax.serialization.msgpack_restore((run / "params.msgpack").read_bytes())
-    except FileNotFoundError as e:
-        raise ConfigError(f"render: {e.filename} is missing; pass a run directory written by `pemjax train`")
-    except (ValueError, KeyError, TypeError) as e:
-        raise ConfigError(f"render: {run} holds an unreadable config.json or params.msgpack ({e}); re-run training")
+    cfg, _ = read_run(run, "render")
     if not 0 <= args.seed_index < cfg.seeds:
         raise ConfigError(f"render: --seed-index {args.seed_index} is out of range; the run has {cfg.seeds} seeds")
-    engine = Engine(cfg)
-    params = jax.tree_util.tree_map(lambda x: x[args.seed_index], raw["actor"])
-
-    def policy(key, obs):
-        return engine.algo.policy(params, obs[None], None)[0]
-
-    states = rollout_states(engine.env, jax.random.PRNGKey(args.episode_seed), policy)
+    act, env = load_policy(run, seed=args.seed_index, what="render")
+    states = rollout_states(env, jax.random.PRNGKey(args.episode_seed), lambda key, obs: act(obs))
     out = Path(args.out) if args.out else run / "episode.gif"
-    render_episode(engine.env.unwrapped, states, out, title=f"{cfg.env} / {cfg.algo}")
+    render_episode(env, states, out, title=f"{cfg.env} / {cfg.algo}")
     print(f"wrote {out}")
     return 0
 
