@@ -13,6 +13,8 @@ fixed for the whole episode so the camera does not jump.
 from __future__ import annotations
 
 import argparse
+import os
+import tempfile
 from pathlib import Path
 from typing import Any, Callable, List, Optional, Sequence, Union
 
@@ -167,15 +169,16 @@ def render_episode(env: MultiAgentEnv, states_or_rollout: Any, path: Union[str, 
     base = _unwrap(env)
     states = [_base_state(env, s) for s in _as_state_list(env, states_or_rollout)]
     frames = _render_frames(base, states, draw, size_px, title)
-    from pemjax.atomic import atomic_write  # the project's one atomic writer (same distribution)
-
     path.parent.mkdir(parents=True, exist_ok=True)
     if suffix == ".gif":
         data = iio.imwrite("<bytes>", np.stack(frames), extension=".gif", duration=int(1000 / fps), loop=0)
     else:
         data = iio.imwrite("<bytes>", frames[0] if len(frames) == 1 else filmstrip(frames, max_png_frames),
                            extension=".png")
-    atomic_write(path, data)
+    # written whole, then renamed over the target: a crash leaves the old file or the new one
+    with tempfile.NamedTemporaryFile(dir=path.parent, prefix=f".{path.name}.", delete=False) as f:
+        f.write(data)
+    os.replace(f.name, path)
     return path
 
 

@@ -389,7 +389,7 @@ def test_learning_check_on_v2_trains_v2_against_the_papers_figures():
 
 
 def test_mpe_baselines_table_and_bad_input(tmp_path, capsys):
-    from envs.mpe.baselines import main
+    from mpe_baselines import main
     out = tmp_path / "b.json"
     assert main(["--envs", "spread", "--versions", "v2", "--episodes", "3", "--out", str(out)]) == 0
     rows = json.loads(out.read_text())["rows"]

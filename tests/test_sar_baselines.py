@@ -1,5 +1,5 @@
-"""The SAR baseline command: table printed, bad input is one line with exit 2."""
-from envs.sar.baselines import main
+"""The SAR baseline command (experiments/sar_baselines.py): table printed, bad input is one line with exit 2."""
+from sar_baselines import main
 
 
 def test_baselines_table(capsys):

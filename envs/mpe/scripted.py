@@ -1,5 +1,5 @@
 """Scripted MPE policies, from each agent's own observation only, for pictures and as the
-reference points trained returns are read against (``python -m envs.mpe.baselines``).
+reference points trained returns are read against (``python experiments/mpe_baselines.py``).
 
 Both steer with a PD law ``force = gain * to_target - damping * velocity`` and turn the force into
 the environment's action format, with the version's continuous signs (``core.force_to_continuous``)."""

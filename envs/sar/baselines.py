@@ -1,22 +1,16 @@
-"""Scripted and random SAR baselines, evaluated in one vmapped call:
-
-    python -m envs.sar.baselines [--env sar] [--episodes 256] [--seed 0]
-
-Prints, for each policy, the mean normalized return (rescued / victims at episode end, the
-paper's Fig. 3 axis) and the mean team return over ``--episodes`` episodes, with 95% CIs.
+"""Scripted and random SAR baselines: ``evaluate(env, policy, key, episodes)`` plays fresh episodes
+in one vmapped call and returns each one's normalized return (rescued / victims at episode end, the
+paper's Fig. 3 axis) and team return. The table of the scripted and random policies is
+``experiments/sar_baselines.py``.
 """
 from __future__ import annotations
 
-import argparse
-import sys
 from typing import Callable, Dict
 
 import jax
 import numpy as np
 
-import envs
 from envs.sar.env import SearchAndRescue
-from envs.sar.scripted import scripted_policy
 from envs.wrappers import first_episodes
 
 SAR_NAMES = ("sar", "sar_discrete", "sar_swarm")
@@ -28,34 +22,3 @@ def evaluate(env: SearchAndRescue, policy: Callable, key: jax.Array, episodes: i
     if not r["done"].all():  # cannot happen: every episode is truncated at max_steps
         raise RuntimeError(f"{int((~r['done']).sum())} episodes did not end within max_steps={env.max_steps}")
     return {"normalized_return": r["normalized_return"], "team_return": r["team_return"]}
-
-
-def main(argv=None) -> int:
-    from pemjax.stats import mean_ci95
-
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--env", default="sar", help=f"one of {', '.join(SAR_NAMES)}")
-    p.add_argument("--episodes", type=int, default=256, help="episodes per policy (default 256)")
-    p.add_argument("--seed", type=int, default=0)
-    a = p.parse_args(argv)
-    if a.env not in SAR_NAMES:
-        print(f"sar baselines: error: unknown env {a.env!r}; valid: {', '.join(SAR_NAMES)}", file=sys.stderr)
-        return 2
-    if a.episodes < 2:
-        print(f"sar baselines: error: --episodes {a.episodes} must be >= 2 (for a CI)", file=sys.stderr)
-        return 2
-    env = envs.make(a.env)
-    key = jax.random.PRNGKey(a.seed)
-    policies = {"scripted": scripted_policy(env), "random": lambda k, obs: env.sample_actions(k)}
-    print(f"{a.env}: {a.episodes} episodes per policy, max_steps={env.max_steps}")
-    print("| policy | normalized return (mean ± 95% CI) | team return (mean ± 95% CI) |")
-    print("|---|---|---|")
-    for name, pol in policies.items():
-        r = evaluate(env, pol, key, a.episodes)
-        (nm, nc), (tm, tc) = mean_ci95(r["normalized_return"]), mean_ci95(r["team_return"])
-        print(f"| {name} | {nm:.3f} ± {nc:.3f} | {tm:.2f} ± {tc:.2f} |")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

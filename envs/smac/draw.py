@@ -9,7 +9,6 @@ from typing import Any
 import matplotlib.patches
 import numpy as np
 
-from envs.smac.env import FIRST_TARGET, MAP_SIZE
 
 TEAM_COLORS = ((0.20, 0.45, 0.85), (0.85, 0.20, 0.15))
 LETTERS = {"marine": "Mr", "marauder": "Md", "medivac": "Mv", "zealot": "Z", "stalker": "S", "colossus": "C"}
@@ -21,7 +20,8 @@ def draw_smac(env: Any, ax: Any, state: Any) -> None:
     hp, shield = np.asarray(state.hp, float), np.asarray(state.shield, float)
     utype = np.asarray(state.utype)
     n = env.n_units
-    ax.add_patch(matplotlib.patches.Rectangle((0, 0), MAP_SIZE, MAP_SIZE, fill=False, edgecolor="black", lw=1.0))
+    side = env.map_size
+    ax.add_patch(matplotlib.patches.Rectangle((0, 0), side, side, fill=False, edgecolor="black", lw=1.0))
     # order lines first, under the units
     enemy_target, _ = env.scripted_orders(state, team=1)
     targets = np.concatenate([_ally_targets(env, state), np.asarray(enemy_target)[n:]])
@@ -46,13 +46,13 @@ def draw_smac(env: Any, ax: Any, state: Any) -> None:
         if kind.shield > 0:
             ax.add_patch(matplotlib.patches.Rectangle((pos[u, 0] - w / 2, y + 0.26), w * shield[u] / kind.shield,
                                                       0.22, color=SHIELD_COLOR, zorder=4))
-    ax.set_xlim(-0.5, MAP_SIZE + 0.5)
-    ax.set_ylim(-0.5, MAP_SIZE + 0.5)
+    ax.set_xlim(-0.5, env.map_size + 0.5)
+    ax.set_ylim(-0.5, env.map_size + 0.5)
 
 
 def _ally_targets(env: Any, state: Any) -> np.ndarray:
     """Unit index each ally's last action aimed at (-1 for none)."""
     act = np.asarray(state.last_action)
     healer = np.array([env.types[t].healer for t in np.asarray(state.utype)[:env.n_units]])
-    j = act - FIRST_TARGET
-    return np.where(act >= FIRST_TARGET, np.where(healer, j, env.n_units + j), -1)
+    j = act - env.first_target
+    return np.where(act >= env.first_target, np.where(healer, j, env.n_units + j), -1)

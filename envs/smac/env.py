@@ -171,6 +171,10 @@ class StarCraftLike(MultiAgentEnv):
                                 np.int32).reshape(self.n_units, self.n_units - 1)
 
     # ---- metadata -----------------------------------------------------------------------------
+    #: the square map's side and the first attack action (draw.py reads them from the env)
+    map_size = MAP_SIZE
+    first_target = FIRST_TARGET
+
     @property
     def global_state_dim(self) -> int:
         return 9 * self.n_all + self.n_units * self.n_actions + 1

@@ -1,0 +1,74 @@
+"""The import graph of the project's two packages points one way: ``envs`` (the environments)
+imports nothing from ``pemjax`` (the trainer), and no two modules import each other. Every import
+counts, function-level ones included (read with ``ast``). Longer loops through a package's
+``__init__`` (a submodule calling ``envs.make``) are Python's ordinary package pattern and allowed."""
+import ast
+import sys
+from collections import defaultdict
+
+from conftest import ROOT
+
+PACKAGES = ("envs", "pemjax")
+
+
+def _modules():
+    mods = {}
+    for pkg in PACKAGES:
+        for f in (ROOT / pkg).rglob("*.py"):
+            name = ".".join(f.relative_to(ROOT).with_suffix("").parts)
+            mods[name.removesuffix(".__init__")] = f
+    return mods
+
+
+def import_graph():
+    """``{module: {project modules it imports}}``; ``from pkg import sub`` is an edge to ``pkg.sub``."""
+    mods = _modules()
+    graph = defaultdict(set)
+    for name, f in mods.items():
+        package = name if f.name == "__init__.py" else name.rpartition(".")[0]
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                if node.level:
+                    parts = package.split(".")[: len(package.split(".")) - node.level + 1]
+                    mod = ".".join(parts + ([node.module] if node.module else []))
+                else:
+                    mod = node.module
+                subs = [f"{mod}.{a.name}" for a in node.names if f"{mod}.{a.name}" in mods]
+                targets = subs + ([mod] if len(subs) < len(node.names) else [])
+            else:
+                continue
+            for t in targets:
+                while t and t not in mods:       # ``import a.b.c`` of a name inside module a.b
+                    t = t.rpartition(".")[0]
+                if t and t != name:
+                    graph[name].add(t)
+    return mods, graph
+
+
+def mutual_imports(graph):
+    """The pairs of modules that import each other."""
+    return sorted({tuple(sorted((a, b))) for a in graph for b in graph[a] if a in graph.get(b, ())})
+
+
+def test_envs_imports_nothing_from_pemjax_and_no_two_modules_import_each_other():
+    mods, graph = import_graph()
+    assert len(mods) > 50 and graph["pemjax.train"] >= {"envs", "pemjax.config"}    # the walk sees imports
+    upward = sorted((a, b) for a in graph for b in graph[a] if a.startswith("envs") and b.startswith("pemjax"))
+    assert not upward, f"envs must not import pemjax: {upward}"
+    assert not mutual_imports(graph), f"modules that import each other: {mutual_imports(graph)}"
+
+
+def test_the_checks_find_planted_faults(tmp_path, monkeypatch):
+    assert mutual_imports({"envs.a": {"envs.b"}, "envs.b": {"envs.a", "envs.c"}, "envs.c": set()}) == [
+        ("envs.a", "envs.b")]
+    # a planted tree: a function-level upward import and a relative import back
+    for rel, text in (("envs/__init__.py", ""), ("envs/x.py", "def f():\n    from pemjax.y import g\n"),
+                      ("pemjax/__init__.py", ""), ("pemjax/y.py", "from . import z\n"),
+                      ("pemjax/z.py", "import pemjax.y\n")):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(text)
+    monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path)
+    _, graph = import_graph()
+    assert graph["envs.x"] == {"pemjax.y"} and mutual_imports(graph) == [("pemjax.y", "pemjax.z")]
