@@ -92,6 +92,29 @@ def make_configs(a: argparse.Namespace, config_for: Callable, fail: Callable[[st
         fail(str(e))
 
 
+def portable_path(path) -> str:
+    """``path`` relative to the repository when it lies inside it (``runs/...``), else as given: a
+    result file records where its runs are without naming the machine's directories."""
+    p = Path(path)
+    try:
+        return str(p.resolve().relative_to(ROOT))
+    except ValueError:
+        return str(p)
+
+
+def make_portable(obj: Any) -> Any:
+    """A result (JSON-like) with every absolute path made portable: inside the repository relative
+    to it, elsewhere (a run directory of another checkout or a temporary one) just its last part."""
+    if isinstance(obj, dict):
+        return {k: make_portable(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [make_portable(v) for v in obj]
+    if isinstance(obj, str) and obj.startswith("/") and "/" in obj[1:] and "\n" not in obj:
+        rel = portable_path(obj)
+        return rel if not rel.startswith("/") else Path(obj).name
+    return obj
+
+
 def unfinished_run(cfg, runs_root: Path) -> Optional[Path]:
     """The newest run directory under ``runs_root`` that trained exactly ``cfg`` (its ``config.json``
     says so), stopped before the end (no ``summary.json``) and has a valid checkpoint to go on from;
@@ -134,7 +157,7 @@ def train_row(cfg, runs_root: Path, progress: bool, curve_key: str, extra_curves
             "steps_per_seed": s["total_steps"],
             "final_mean": float(mean), "final_ci95": float(ci), "final_per_seed": [float(v) for v in curve[:, -1]],
             "wall_s": wall, "compile_s": s["compile_time_s"], "steps_per_second": s["steps_per_second"],
-            "resumed_from_iteration": s["resumed_from_iteration"], "run_dir": str(res["run_dir"]),
+            "resumed_from_iteration": s["resumed_from_iteration"], "run_dir": portable_path(res["run_dir"]),
             "curve_env_steps": [int(v) for v in np.asarray(ev["env_steps"])[0]],
             f"curve_{curve_key}": curve.tolist(),
             **{f"curve_{k}": np.asarray(ev[k]).tolist() for k in extra_curves}}
@@ -297,3 +320,15 @@ def run_cells(a: argparse.Namespace, json_path: Path, rows: list, run_cell: Call
     order = list(a.configs)
     named = sorted((r for r in rows if key(r) in a.configs), key=lambda r: order.index(key(r)))
     return named + [r for r in rows if key(r) not in a.configs]
+
+
+if __name__ == "__main__":
+    # python experiments/_study.py --portable FILE.json ...: rewrite result files with portable paths
+    import sys
+
+    if sys.argv[1:2] != ["--portable"] or len(sys.argv) < 3:
+        sys.exit("usage: python experiments/_study.py --portable RESULT.json ...")
+    from pemjax.atomic import write_json
+
+    for name in sys.argv[2:]:
+        write_json(name, make_portable(json.loads(Path(name).read_text())))

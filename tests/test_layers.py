@@ -72,3 +72,32 @@ def test_the_checks_find_planted_faults(tmp_path, monkeypatch):
     monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path)
     _, graph = import_graph()
     assert graph["envs.x"] == {"pemjax.y"} and mutual_imports(graph) == [("pemjax.y", "pemjax.z")]
+
+
+def test_committed_results_and_docs_name_no_machine_paths():
+    """Every committed result, doc and config file is portable: no absolute path of a machine's
+    directories (run directories are recorded relative to the repository, see
+    ``experiments/_study.py --portable``)."""
+    import re
+    import subprocess
+
+    files = subprocess.run(["git", "ls-files", "*.json", "*.md", "*.toml"], cwd=ROOT, capture_output=True,
+                           text=True, check=True).stdout.split()
+    assert any(f.startswith("experiments/results/") for f in files)
+    pattern = re.compile(r'(?:^|[^\w.~])/(?:work|root|tmp|home|Users|mnt|opt|var|srv)/')
+    bad = [f for f in files if (ROOT / f).is_file() and pattern.search((ROOT / f).read_text(errors="replace"))]
+    assert not bad, f"absolute machine paths in committed files (make them relative): {bad}"
+
+
+def test_make_portable_rewrites_only_absolute_paths():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("_study_portable", ROOT / "experiments" / "_study.py")
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    res = {"runs": [{"run_dir": str(ROOT / "runs" / "x" / "20261221_spread_happo"), "wall_s": 3.0},
+                    {"run_dir": "/elsewhere/runs/20261221_spread_mappo", "note": "a / b"}], "flags": "/x"}
+    assert study.make_portable(res) == {
+        "runs": [{"run_dir": "runs/x/20261221_spread_happo", "wall_s": 3.0},
+                 {"run_dir": "20261221_spread_mappo", "note": "a / b"}], "flags": "/x"}
+    assert study.portable_path(ROOT / "runs" / "y") == "runs/y"
