@@ -54,6 +54,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from pemjax.algorithms.registry import SPECS  # noqa: E402
 from pemjax.atomic import write_json  # noqa: E402
 from pemjax.cliutil import OneLineParser, comma_list, failer  # noqa: E402
 from pemjax.config import ALGOS, ConfigError, load_config, nest, parse_override  # noqa: E402
@@ -75,13 +76,9 @@ CONFIGS: Dict[str, Dict[str, Any]] = {
 #: timed past the warm-up (warmup_steps 0) so that every timed iteration updates
 OFFPOLICY_CONFIG = "harl-mpe-offpolicy"
 OFFPOLICY_OVERRIDES: Dict[str, Any] = {"warmup_steps": 0}
-OFFPOLICY_ALGOS = ("matd3", "hatd3", "masac", "ddqn", "qmix")
-#: the loss whose finiteness each family's timed runs must keep
-LOSS_KEY = {"matd3": "critic_loss", "hatd3": "critic_loss", "masac": "critic_loss", "ddqn": "q_loss",
-            "qmix": "q_loss"}
-ALGO_LABEL = {"pem_happo": "PEM+HAPPO", "mappo": "MAPPO", "happo": "HAPPO", "haa2c": "HAA2C",
-              "pem_haa2c": "PEM+HAA2C", "pem_mappo": "PEM+MAPPO", "matd3": "MATD3", "hatd3": "HATD3",
-              "masac": "MASAC", "ddqn": "DDQN", "qmix": "QMIX"}
+OFFPOLICY_ALGOS = tuple(name for name, s in SPECS.items() if s.family == "offpolicy")
+#: the table labels (the registry's)
+ALGO_LABEL = {name: s.label for name, s in SPECS.items()}
 
 QUOTED = "quoted, measured before this project, not in this run"
 #: peer figures measured on this 2-core CPU before the project (from the issue text)
@@ -185,7 +182,7 @@ def measure_throughput(config_name: str, algo: str, seeds: int, iters: int, min_
             t0 = time.perf_counter()
             out = jax.block_until_ready(compiled(keys, ids))
             times.append(time.perf_counter() - t0)
-    loss = LOSS_KEY.get(algo, "critic_loss")
+    loss = SPECS[algo].loss_key   # the loss whose finiteness the timed runs must keep
     if not np.all(np.isfinite(np.asarray(out["metrics"][loss]))):
         raise RuntimeError(f"{config_name}/{algo}: non-finite {loss.replace('_', ' ')} during the benchmark")
     steps_per_call = cfg.num_iterations * cfg.iteration_steps * seeds

@@ -21,13 +21,10 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
-ALGO_LABEL = {"happo": "HAPPO", "pem_happo": "PEM+HAPPO", "mappo": "MAPPO", "pem_mappo": "PEM+MAPPO",
-              "haa2c": "HAA2C", "pem_haa2c": "PEM+HAA2C", "masac": "MASAC", "ddqn": "DDQN", "qmix": "QMIX",
-             "hatrpo": "HATRPO", "pem_hatrpo": "PEM+HATRPO", "matd3": "MATD3", "hatd3": "HATD3"}
-
-
 def label(algo: str) -> str:
-    return ALGO_LABEL.get(algo, algo)
+    """The algorithm's table label (the registry's ``AlgoSpec.label``)."""
+    from pemjax.algorithms.registry import label as registry_label
+    return registry_label(algo)
 
 
 def single_threaded_eigen() -> None:

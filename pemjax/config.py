@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Tuple
 
-from pemjax.algorithms import ALGOS  # one definition each: the algorithm families' names
+from pemjax.algorithms import ALGOS, SPECS, spec  # one definition each: the algorithms' facts
 from pemjax.algorithms.actor import ENTROPY_MEASURES  # the on-policy entropy measures
 from pemjax.pem import PEM_MODES, PEM_ROLES  # and the PEM module's modes and roles
 
@@ -193,8 +193,7 @@ class Config:
     def iteration_steps(self) -> int:
         """Environment steps one iteration takes per seed: the on-policy rollout (``batch_size``), or
         the off-policy family's ``train_interval`` vectorised steps."""
-        from pemjax.algorithms import family_of
-        return self.num_envs * (self.train_interval if family_of(self.algo) == "offpolicy" else self.rollout_len)
+        return self.num_envs * (self.train_interval if spec(self.algo).family == "offpolicy" else self.rollout_len)
 
     @property
     def num_iterations(self) -> int:
@@ -225,11 +224,13 @@ class Config:
 
     @property
     def sequential(self) -> bool:
-        return self.algo_base in ("happo", "haa2c", "hatrpo")
+        """Agents are updated one after another (the registry's ``AlgoSpec.sequential``)."""
+        return spec(self.algo).sequential
 
     @property
     def algo_base(self) -> str:
-        return self.algo.removeprefix("pem_")
+        """The algorithm a PEM variant is one of (the algorithm itself otherwise)."""
+        return spec(self.algo).base
 
     def to_dict(self) -> Dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -242,22 +243,9 @@ class Config:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
 
 
-# Algorithm defaults: the PEM variants switch PEM on with the paper's reading (scalar, Eq. 15);
-# HATRPO has no entropy bonus in HARL (PEM+HATRPO keeps entropy_coef for PEM's warm start).
-ALGO_DEFAULTS: Dict[str, Dict[str, Any]] = {
-    "happo": {"pem": {"mode": "off"}},
-    "haa2c": {"pem": {"mode": "off"}},
-    "hatrpo": {"pem": {"mode": "off"}, "entropy_coef": 0.0},
-    "mappo": {"pem": {"mode": "off"}},
-    "pem_happo": {"pem": {"mode": "scalar"}},
-    "pem_haa2c": {"pem": {"mode": "scalar"}},
-    "pem_hatrpo": {"pem": {"mode": "scalar"}},
-    "pem_mappo": {"pem": {"mode": "scalar"}},
-    # the off-policy family has no PEM variant; policy_freq is TD3's (1 = every update elsewhere)
-    "masac": {"policy_freq": 1},
-    "ddqn": {"policy_freq": 1},
-    "qmix": {"policy_freq": 1},
-}
+#: the config values each algorithm sets (its registry entry's ``defaults``): the PEM variants switch
+#: PEM on with the paper's reading (scalar, Eq. 15), HATRPO has no entropy bonus in HARL, ...
+ALGO_DEFAULTS: Dict[str, Dict[str, Any]] = {name: dict(s.defaults) for name, s in SPECS.items() if s.defaults}
 
 
 def _fail(key: str, value: Any, allowed: str) -> None:
@@ -424,10 +412,9 @@ def validate(cfg: Config) -> Config:
         v = getattr(cfg, key)
         if not (v >= 0 and math.isfinite(v)):
             _fail(key, v, "must be a finite number >= 0")
-    from pemjax.algorithms import family_of
-    if family_of(cfg.algo) == "offpolicy":
+    if spec(cfg.algo).family == "offpolicy":
         _validate_offpolicy(cfg, env)
-    if cfg.algo_base == "hatrpo" and cfg.pem.mode == "gradient":
+    if spec(cfg.algo).learner == "trust_region" and cfg.pem.mode == "gradient":
         _fail("pem.mode", cfg.pem.mode, "hatrpo takes one trust-region step on a scalar objective: use off or scalar")
     if not (0 < cfg.clip < 1):
         _fail("clip", cfg.clip, "must lie in (0, 1)")
@@ -473,9 +460,7 @@ def validate(cfg: Config) -> Config:
 
 
 def _validate_offpolicy(cfg: Config, env) -> None:
-    from pemjax.algorithms import ACTION_SPACE
-
-    needs = ACTION_SPACE[cfg.algo]
+    (needs,) = spec(cfg.algo).action_spaces   # each off-policy algorithm trains on one
     if (needs == "continuous") != bool(env.continuous):
         _fail("algo", cfg.algo, f"needs {needs} actions but {cfg.env} is set to "
                                 f"{'continuous' if env.continuous else 'discrete'} ones"

@@ -24,6 +24,7 @@ import optax
 from pemjax import pem as P
 from pemjax.algorithms.losses import OBJECTIVES
 from pemjax.algorithms.minibatch import shuffled_minibatches
+from pemjax.algorithms.registry import spec
 from pemjax.rollout import ActorSet
 
 #: how the objective's entropy is measured over a minibatch (``Config.entropy_measure``)
@@ -76,7 +77,7 @@ class ActorUpdate:
 
     @classmethod
     def from_config(cls, cfg, actors: ActorSet, tx):
-        return cls(actors=actors, tx=tx, objective=OBJECTIVES[cfg.algo_base], clip=cfg.clip,
+        return cls(actors=actors, tx=tx, objective=OBJECTIVES[spec(cfg.algo).learner], clip=cfg.clip,
                    ppo_epoch=cfg.ppo_epoch, num_minibatch=cfg.num_minibatch, entropy_coef=cfg.entropy_coef,
                    pem_mode=cfg.pem.mode, pem_roles=cfg.pem.roles, pem_beta=cfg.pem.beta,
                    pem_beta0=cfg.pem.beta0, pem_coef=cfg.pem.coef,

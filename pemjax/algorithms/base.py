@@ -33,8 +33,9 @@ the on-policy family's effective entropy coefficient under ``entropy_measure = "
 The engine adds ``iteration`` and ``env_steps`` to every iteration's metrics and owns everything
 generic: the scans over iterations, evaluation, seed vmapping and sharding, chunking, checkpoints
 (the whole ``state``), metrics transfer and the NaN guard. A new family (e.g. an off-policy one with
-a replay buffer in its state) adds its module, its algorithm names to ``FAMILIES`` in
-``pemjax/algorithms/__init__.py`` and its config keys; the engine does not change.
+a replay buffer in its state) adds its module, its class to ``FAMILY_CLASSES`` and its algorithms'
+entries to ``SPECS`` in ``pemjax/algorithms/registry.py``, and its config keys; the engine does not
+change.
 """
 from __future__ import annotations
 

@@ -37,4 +37,5 @@ def critic_loss(values, old_values, targets, *, clip, value_clip=True, use_huber
     return jnp.mean(loss)
 
 
-OBJECTIVES = {"happo": happo_actor_objective, "haa2c": haa2c_actor_objective, "mappo": happo_actor_objective}
+#: the registry's on-policy ``AlgoSpec.learner`` -> its actor objective (HAPPO's and MAPPO's is the clip)
+OBJECTIVES = {"clip": happo_actor_objective, "unclipped": haa2c_actor_objective}

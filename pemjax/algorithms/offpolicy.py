@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 
 from pemjax.algorithms.qlearning import QLearning
+from pemjax.algorithms.registry import spec
 from pemjax.algorithms.sac import SAC
 from pemjax.algorithms.td3 import TD3
 from pemjax.rollout import team_reward
@@ -36,12 +37,11 @@ from pemjax.rollout import team_reward
 if TYPE_CHECKING:
     from pemjax.config import Config
 
-#: algorithm -> its learner (the action space each needs: ``pemjax.algorithms.ACTION_SPACE``)
-LEARNERS = {"matd3": lambda cfg, env: TD3(cfg, env, sequential=False),
-            "hatd3": lambda cfg, env: TD3(cfg, env, sequential=True),
-            "masac": lambda cfg, env: SAC(cfg, env),
-            "ddqn": lambda cfg, env: QLearning(cfg, env, mix=False),
-            "qmix": lambda cfg, env: QLearning(cfg, env, mix=True)}
+#: the registry's ``AlgoSpec.learner`` -> the learner, built from the config, the env and the spec
+#: (HATD3 is TD3 with ``sequential``; QMIX is Q-learning with the mixer)
+LEARNERS = {"td3": lambda cfg, env, s: TD3(cfg, env, sequential=s.sequential),
+            "sac": lambda cfg, env, s: SAC(cfg, env),
+            "qlearning": lambda cfg, env, s: QLearning(cfg, env, mix=s.name == "qmix")}
 
 
 @flax.struct.dataclass
@@ -57,7 +57,8 @@ class OffPolicyState:
 class OffPolicy:
     def __init__(self, cfg: "Config", env):
         self.cfg, self.env = cfg, env
-        self.learner = LEARNERS[cfg.algo](cfg, env)
+        algo = spec(cfg.algo)
+        self.learner = LEARNERS[algo.learner](cfg, env, algo)
         self.guarded = self.learner.guarded
         self.steps_per_iteration = cfg.iteration_steps
         self.groups = cfg.update_per_train * cfg.train_interval // cfg.policy_freq

@@ -20,6 +20,7 @@ import optax
 from pemjax import valuenorm as VN
 from pemjax.algorithms.actor import ActorUpdate, entropy_note
 from pemjax.algorithms.critic import CriticUpdate
+from pemjax.algorithms.registry import spec
 from pemjax.algorithms.trpo import TrustRegionUpdate
 from pemjax.networks import Actor, Critic, Policy
 from pemjax.rollout import ActorSet, episode_stats, gae, rollout
@@ -62,7 +63,7 @@ class OnPolicy:
         self.critic = Critic(hidden=tuple(cfg.hidden), activation=cfg.activation, layer_norm=cfg.layer_norm)
         self.actor_tx = optimizer(cfg, cfg.actor_lr)
         self.critic_tx = optimizer(cfg, cfg.critic_lr)
-        self.trust_region = cfg.algo_base == "hatrpo"
+        self.trust_region = spec(cfg.algo).learner == "trust_region"
         if self.trust_region:   # no optimizer: the actor state carries an empty opt_state
             self.actor_update = TrustRegionUpdate.from_config(cfg, self.actors)
         else:
