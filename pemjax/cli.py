@@ -89,6 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed-index", type=int, default=0, help="which of the run's seeds (default 0)")
     r.add_argument("--episode-seed", type=int, default=0, help="random seed of the rendered episode")
     r.add_argument("--out", default=None, help="output .gif or .png (default RUN_DIR/episode.gif)")
+    sub.add_parser("options", help="print every config key with its type, default and meaning (Markdown)")
     return p
 
 
@@ -270,6 +271,10 @@ def _main(args, run_kwargs) -> int:
             return _train(args, **run_kwargs)
         if args.command == "render":
             return _render(args)
+        if args.command == "options":
+            from pemjax.options import reference
+            print(reference())
+            return 0
         if args.command == "compare":
             from pemjax.compare import compare
             print(compare([Path(d) for d in args.run_dirs], args.metric, Path(args.out) if args.out else None))

@@ -53,13 +53,16 @@ class PEMConfig:
 
 @dataclass(frozen=True)
 class Config:
+    #: the environment: any name in ``envs.registered()``
     env: str = "spread"
     #: keyword arguments for envs.make (e.g. {"continuous": False})
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
-    #: the default PEM settings (pem.mode "off") belong to plain HAPPO; load_config applies the
-    #: pem_* variants' defaults (ALGO_DEFAULTS)
+    #: the algorithm: any name of the registry (``pemjax.algorithms.registry``); ``load_config``
+    #: applies its defaults (e.g. the pem_* variants switch PEM on)
     algo: str = "happo"
+    #: seeds trained at once (vmapped; sharded over the devices when they divide)
     seeds: int = 1
+    #: the base seed: run i's key is ``split(PRNGKey(seed), n)[i]``
     seed: int = 0
     #: the runs are seeds ``seed_offset .. seed_offset + seeds - 1`` of the base ``seed``: seed i's key
     #: is ``split(PRNGKey(seed), n)[i]`` for any n > i, so a study can train seeds 0-1 in one call and
@@ -67,13 +70,21 @@ class Config:
     seed_offset: int = 0
     #: environment steps per seed (each step of one parallel environment counts once)
     total_steps: int = 2_000_000
+    #: parallel environments per seed
     num_envs: int = 20
+    #: on-policy: steps per environment in one iteration's rollout (batch = num_envs x rollout_len)
     rollout_len: int = 200
+    #: on-policy: passes over the batch per actor update
     ppo_epoch: int = 5
+    #: on-policy: actor minibatches per pass (must divide the batch)
     num_minibatch: int = 1
+    #: on-policy: passes over the batch per critic update
     critic_epoch: int = 5
+    #: on-policy: critic minibatches per pass (must divide the batch)
     critic_num_minibatch: int = 1
+    #: PPO's ratio clip epsilon, in (0, 1) (HATRPO and HAA2C ignore it; the critic's value clip uses it)
     clip: float = 0.2
+    #: the entropy bonus c_entropy (PEM's warm start too)
     entropy_coef: float = 0.01
     #: the on-policy family: how the entropy in the actor objective (the bonus, and PEM's input) is
     #: measured over a minibatch: "mean" over its samples, or "minibatch_sum", HARL's continuous-
@@ -82,28 +93,44 @@ class Config:
     #: (printed at start). Discrete actions keep the mean, as HARL's term did; logged entropies are
     #: per-sample means either way
     entropy_measure: str = "mean"
+    #: discount factor, in [0, 1]
     gamma: float = 0.99
+    #: GAE's lambda, in [0, 1]
     gae_lambda: float = 0.95
+    #: the actors' Adam learning rate
     actor_lr: float = 5e-4
+    #: the critics' Adam learning rate
     critic_lr: float = 5e-4
+    #: on-policy: Adam's epsilon
     adam_eps: float = 1e-5
+    #: gradients are clipped to this global norm
     max_grad_norm: float = 10.0
+    #: hidden layer widths of every MLP (actors, critics, Q networks)
     hidden: Tuple[int, ...] = (128, 128)
+    #: hidden activation: relu or tanh
     activation: str = "relu"
+    #: LayerNorm after each hidden layer (and on the inputs)
     layer_norm: bool = True
     #: HARL's Gaussian std parametrisation: std = sigmoid(log_std / std_x) * std_y, log_std init std_x
     std_x_coef: float = 1.0
+    #: HARL's Gaussian std scale: std = sigmoid(log_std / std_x_coef) * std_y_coef
     std_y_coef: float = 0.5
     #: HATRPO's trust region (HARL's definition and defaults; MPE files set kl_threshold 0.005):
     #: the mean KL(old || new) a step may reach, the backtracking line search (ls_step fractions
     #: backtrack_coeff**k; accept when the improvement exceeds accept_ratio x the expected one), and
     #: the conjugate gradient on the damped Fisher-vector product
     kl_threshold: float = 0.01
+    #: HATRPO: line-search fractions tried (backtrack_coeff ** k, k < ls_step)
     ls_step: int = 10
+    #: HATRPO: the line search's step shrink factor, in (0, 1)
     backtrack_coeff: float = 0.8
+    #: HATRPO: accept a step whose improvement exceeds this x the expected one
     accept_ratio: float = 0.5
+    #: HATRPO: conjugate-gradient iterations
     cg_iters: int = 10
+    #: HATRPO: damping added to the Fisher-vector product
     cg_damping: float = 0.1
+    #: HATRPO: conjugate gradient stops below this residual
     cg_residual_tol: float = 1e-10
     #: the off-policy family (MATD3, HATD3, MASAC, DDQN, QMIX; HARL's off-policy defaults): a replay
     #: buffer of buffer_size transitions per run, batches of replay_batch_size, warmup_steps env steps
@@ -111,10 +138,15 @@ class Config:
     #: update_per_train x train_interval updates in groups of policy_freq (TD3's delayed actor);
     #: targets move by polyak
     buffer_size: int = 1_000_000
+    #: off-policy: transitions per gradient update
     replay_batch_size: int = 1000
+    #: off-policy: env steps of uniformly random actions before learning
     warmup_steps: int = 10_000
+    #: off-policy: vectorised env steps per iteration
     train_interval: int = 50
+    #: off-policy: updates per env step of an iteration (update_per_train x train_interval per iteration)
     update_per_train: int = 1
+    #: off-policy: target networks move by this fraction each update, in [0, 1]
     polyak: float = 0.005
     #: off-policy: the team reward is multiplied by this before it goes into the replay buffer, so
     #: the learners' values and targets are on this scale (returns are reported unscaled); 1 = as is
@@ -126,21 +158,32 @@ class Config:
     #: TD3: exploration noise, target-policy smoothing noise and its clip (all x half the action
     #: range), actor update every policy_freq critic updates; HATD3's agent order fixed or random
     expl_noise: float = 0.1
+    #: TD3: target-policy smoothing noise (x half the action range)
     policy_noise: float = 0.2
+    #: TD3: the smoothing noise's clip (x half the action range)
     noise_clip: float = 0.5
+    #: TD3: actor (and target) update every policy_freq critic updates
     policy_freq: int = 2
+    #: HATD3: update the agents in a fixed order instead of a fresh random one
     fixed_order: bool = False
     #: MASAC: initial temperature, its learning rate, tuned automatically (target entropy -|A_i|)
     alpha: float = 1.0
+    #: MASAC: the temperature's learning rate
     alpha_lr: float = 3e-4
+    #: MASAC: tune the temperature automatically (target entropy -|A_i|)
     auto_alpha: bool = True
     #: DDQN / QMIX: epsilon-greedy from epsilon_start to epsilon_finish over epsilon_anneal_steps env
     #: steps, one Q network shared by the agents (one-hot id appended) or one each, QMIX's mixer
     epsilon_start: float = 1.0
+    #: DDQN / QMIX: the final epsilon of epsilon-greedy exploration
     epsilon_finish: float = 0.05
+    #: DDQN / QMIX: env steps over which epsilon falls linearly
     epsilon_anneal_steps: int = 100_000
+    #: DDQN / QMIX: one Q network for all agents (one-hot id appended) instead of one each
     share_q_params: bool = True
+    #: QMIX: the mixer's embedding width
     mixer_embed: int = 32
+    #: QMIX: the hypernetworks' hidden width
     hypernet_hidden: int = 64
     #: QMIX: scale of the initial kernels of the hypernetworks' weight outputs (1 = flax's default)
     mixer_init_scale: float = 1.0
@@ -150,6 +193,7 @@ class Config:
     #: DDQN / QMIX: the Q networks' (and mixer's) Adam epsilon (1e-8, optax's and PyTorch's default)
     #: and decoupled weight decay (AdamW; 0 = plain Adam, the default)
     q_adam_eps: float = 1e-8
+    #: DDQN / QMIX: AdamW's decoupled weight decay (0 = plain Adam)
     q_weight_decay: float = 0.0
     #: QMIX: the mixer, "qmix" (the monotonic hypernetwork mixer) or "vdn" (Q_tot = sum_i Q_i, no
     #: parameters: VDN, Sunehag et al., 2018)
@@ -163,20 +207,27 @@ class Config:
     #: a smaller beta leans less on the maximum (large beta: the double-Q target); 0 (the default)
     #: is the double-Q target
     target_softmax_beta: float = 0.0
+    #: on-policy critic: the Huber loss's delta (on normalised targets)
     huber_delta: float = 10.0
+    #: on-policy critic: Huber loss (else the squared error)
     use_huber: bool = True
+    #: on-policy critic: HARL's clipped value loss (max of clipped and unclipped)
     value_clip: bool = True
+    #: on-policy critic: normalise the value targets (HARL's ValueNorm)
     value_norm: bool = True
+    #: on-policy critic: the value loss's weight
     value_loss_coef: float = 1.0
     #: how per-agent rewards become the team reward the critic learns: "mean" or "sum"
     reward_reduce: str = "mean"
     #: deterministic evaluation every this many iterations (and always at the end)
     eval_every: int = 10
+    #: episodes of each deterministic evaluation
     eval_episodes: int = 32
     #: iterations per compiled chunk; the runner saves a checkpoint (whole TrainState, all seeds)
     #: after each. A multiple of eval_every; 0 = the whole run in one chunk, no checkpoints;
     #: None (default) = the multiple of eval_every nearest to 50
     checkpoint_every: Optional[int] = None
+    #: the PEM settings (``pem.*`` keys, ``PEMConfig``)
     pem: PEMConfig = field(default_factory=PEMConfig)
     #: a hyperparameter sweep: dotted key -> values (only ``SWEEPABLE`` keys, which change neither
     #: shapes nor control flow). Every point of the grid (the product of the lists: keys in sorted
