@@ -27,3 +27,23 @@ def test_readme_is_a_landing_page():
     assert len(lines) <= 150
     head = "\n".join(lines[:6])
     assert "make train ENV=spread" in head and "make test" in head
+
+
+def test_every_relative_link_and_picture_in_the_docs_is_a_committed_file():
+    import re
+    import subprocess
+
+    tracked = set(subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True,
+                                 check=True).stdout.split())
+    docs = [f for f in tracked if f.endswith(".md")]
+    broken = []
+    for doc in docs:
+        base = (ROOT / doc).parent
+        for target in re.findall(r"\]\(([^)\s]+)\)", (ROOT / doc).read_text()):
+            if re.match(r"[a-z]+:", target) or target.startswith("#"):
+                continue   # a web address or an anchor in the same page
+            path = (base / target.split("#")[0]).resolve()
+            rel = str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+            if rel not in tracked and not any(t.startswith(rel.rstrip("/") + "/") for t in tracked):
+                broken.append(f"{doc} -> {target}")
+    assert not broken, f"links to files that are not committed: {broken}"
