@@ -5,6 +5,8 @@ a point's seed s equals a separate run of that seed."""
 from __future__ import annotations
 
 import sys
+from pathlib import Path
+from typing import Optional
 
 import jax
 import numpy as np
@@ -62,4 +64,34 @@ def seed_keys(cfg: Config):
 def run_ids(cfg: Config):
     """``arange(runs)`` on the run sharding (the chunk function's second argument)."""
     return _place(cfg, jax.numpy.arange(cfg.num_runs))
+
+
+def available_memory() -> Optional[int]:
+    """Bytes of memory available now (Linux ``MemAvailable``), or None where unknown."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def check_memory(cfg: Config, state_shapes, processes: int = 1) -> None:
+    """Print the training state's size when it is large (replay buffers) and refuse, with the
+    figure, a run whose state alone would not fit in the memory available (this process's share
+    of the runs, in a distributed run of ``processes``)."""
+    total = sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(state_shapes))
+    per_run = total / cfg.num_runs
+    runs = cfg.num_runs // processes
+    here = f"{runs} runs" if processes == 1 else f"this process's {runs} runs"
+    total = per_run * runs
+    if total > 256 * 2 ** 20:
+        print(f"training state: {per_run / 2 ** 20:,.0f} MiB per run, {total / 2 ** 30:.2f} GiB for "
+              f"{here} (replay buffers included)", file=sys.stderr)
+    available = available_memory()
+    if available is not None and total > 0.9 * available:
+        raise ConfigError(f"config: the training state needs {total / 2 ** 30:.2f} GiB ({per_run / 2 ** 20:,.0f} MiB "
+                          f"per run x {here}) but {available / 2 ** 30:.2f} GiB are available; lower "
+                          f"buffer_size, seeds or num_envs")
 

@@ -198,3 +198,29 @@ def barrier(name: str) -> None:
     if processes() > 1:
         from jax.experimental import multihost_utils
         multihost_utils.sync_global_devices(name)
+
+
+class Host:
+    """This process's part in a training run, the one place the host loop asks what differs
+    between a single process and a distributed run: who writes files (``main``), how a chunk's
+    metrics reach the host (``fetch``: a device read, or a gather from every process), and the
+    cross-process steps (``collective``, ``broadcast_*``, ``barrier``), no-ops in one process."""
+
+    def __init__(self):
+        self.processes = processes()
+        self.distributed = self.processes > 1
+        self.main = is_main()
+
+    collective = staticmethod(collective)
+    gather = staticmethod(gather)
+    broadcast_int = staticmethod(broadcast_int)
+    broadcast_text = staticmethod(broadcast_text)
+    barrier = staticmethod(barrier)
+
+    def fetch(self, metrics: Any, state_iteration, run_dir=None) -> Any:
+        """A chunk's metrics as numpy on this host: every run's, in a distributed run too."""
+        if not self.distributed:
+            return jax.device_get(metrics)
+        with collective(f"the metrics up to iteration {int(local_first(state_iteration))}", run_dir):
+            return gather(metrics)
+

@@ -1,9 +1,11 @@
-"""The host loop of a training run: chunks of the engine, and after each one the small pieces
-that look at it (NaN guard, metrics log, progress bar, checkpoint); then summary, parameters and
-curve. Every file is written atomically (``pemjax.atomic``). The runs are the config's seeds, times
-its sweep points (``pemjax.devices``). In a distributed run (``pemjax.distributed``) every process
-runs this loop on its share of the runs; each chunk's metrics are gathered to all of them, and
-process 0 alone writes the run directory (checkpoints: every process its shards)."""
+"""The host loop of a training run: chunks of the engine, and after each one the observers that
+look at its metrics (NaN guard, metrics log, dashboards, progress, the caller's events), then its
+checkpoint; at the end the summary, parameters and curve. Every file is written atomically
+(``pemjax.atomic``). The runs are the config's seeds, times its sweep points (``pemjax.devices``).
+What differs in a distributed run (``pemjax.distributed``) sits behind its ``Host``: every process
+runs this loop on its share of the runs, each chunk's metrics are gathered to all of them, and
+process 0 alone writes the run directory (checkpoints: every process its shards). The run
+directory's naming, resume checks and final files are ``pemjax.rundir``'s."""
 from __future__ import annotations
 
 import sys
@@ -15,14 +17,14 @@ import jax
 import numpy as np
 
 from pemjax import checkpoint as ckpt
-from pemjax import distributed as dist
-from pemjax import guard, report
-from pemjax.atomic import atomic_write
-from pemjax.config import Config, ConfigError
-from pemjax.devices import run_ids, run_sharding, seed_keys
+from pemjax import guard, report, rundir
+from pemjax.config import Config
+from pemjax.devices import check_memory, run_ids, run_sharding, seed_keys
+from pemjax.distributed import Host
 from pemjax.guard import NonFiniteError
 from pemjax.metrics_log import MetricsLog
 from pemjax.progress import Progress
+from pemjax.rundir import new_run_dir
 from pemjax.train import CompiledChunks, Engine, Step, chunk_plan
 
 __all__ = ["NonFiniteError", "new_run_dir", "run_training"]
@@ -32,56 +34,84 @@ __all__ = ["NonFiniteError", "new_run_dir", "run_training"]
 Event = Callable[[str, int], None]
 
 
-def new_run_dir(root: Path, cfg: Config) -> Path:
-    """A fresh ``root/<time>_<env>_<algo>[-k]/``."""
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    base = Path(root) / f"{stamp}_{cfg.env}_{cfg.algo}"
-    path, i = base, 1
-    while path.exists():
-        path, i = base.with_name(f"{base.name}-{i}"), i + 1
-    path.mkdir(parents=True)
-    return path
+class Observer:
+    """Looks at every chunk: ``chunk(c, met, ev)`` once its metrics are on the host (``[runs, ...]``
+    numpy), in the order the observers are listed (the guard first: a bad chunk stops the run
+    before anything of it is written), ``checkpoint(c)`` once its checkpoint is saved, ``close()``
+    at the end, whatever happened."""
 
-
-def _available_memory() -> Optional[int]:
-    """Bytes of memory available now (Linux ``MemAvailable``), or None where unknown."""
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024
-    except OSError:
+    def chunk(self, c: int, met: Dict[str, np.ndarray], ev: Dict[str, np.ndarray]) -> None:
         pass
-    return None
+
+    def checkpoint(self, c: int) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
-def check_memory(cfg: Config, state_shapes) -> None:
-    """Print the training state's size when it is large (replay buffers) and refuse, with the
-    figure, a run whose state alone would not fit in the memory available (this process's share
-    of the runs, in a distributed run)."""
-    total = sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(state_shapes))
-    per_run = total / cfg.num_runs
-    runs = cfg.num_runs // dist.processes()
-    here = f"{runs} runs" if dist.processes() == 1 else f"this process's {runs} runs"
-    total = per_run * runs
-    if total > 256 * 2 ** 20:
-        print(f"training state: {per_run / 2 ** 20:,.0f} MiB per run, {total / 2 ** 30:.2f} GiB for "
-              f"{here} (replay buffers included)", file=sys.stderr)
-    available = _available_memory()
-    if available is not None and total > 0.9 * available:
-        raise ConfigError(f"config: the training state needs {total / 2 ** 30:.2f} GiB ({per_run / 2 ** 20:,.0f} MiB "
-                          f"per run x {here}) but {available / 2 ** 30:.2f} GiB are available; lower "
-                          f"buffer_size, seeds or num_envs")
+class _Guard(Observer):
+    def __init__(self, guarded, ckpt_dir, checkpointing, describe):
+        self.guarded, self.ckpt_dir, self.checkpointing, self.describe = guarded, ckpt_dir, checkpointing, describe
+
+    def chunk(self, c, met, ev):
+        guard.check(met, self.guarded, ckpt.latest(self.ckpt_dir) if self.checkpointing else None, self.ckpt_dir,
+                    self.describe)
 
 
-def _restore(chunks: CompiledChunks, ckpt_dir: Path, start: int, keys, cfg: Config):
-    """The stacked state of checkpoint ``start`` and its meta, onto the run's seed sharding."""
-    target = ckpt.abstract_like(jax.eval_shape(chunks.init, keys), run_sharding(cfg))
-    state, meta = ckpt.restore(ckpt_dir, start, target)
-    held = int(dist.local_first(state.iteration))
-    if held != start:
-        raise ckpt.CheckpointError(f"checkpoint {ckpt_dir / str(start)} holds iteration {held}, not {start}; "
-                                   f"the run directory is damaged")
-    return state, meta
+class _Log(Observer):
+    """``metrics.jsonl`` (process 0 writes it) and every chunk's metrics kept for the result."""
+
+    def __init__(self, log: MetricsLog):
+        self.log, self.chunks = log, []
+
+    def chunk(self, c, met, ev):
+        self.log.append(met, ev)
+        self.chunks.append(met)
+
+
+class _Dashboard(Observer):
+    def __init__(self, dashboard):
+        self.dashboard = dashboard
+
+    def chunk(self, c, met, ev):
+        self.dashboard.log_chunk(met, ev)
+
+    def close(self):
+        self.dashboard.close()
+
+
+class _Bar(Observer):
+    """The progress bar: fed per iteration by the chunks' device callbacks, or per chunk from the
+    gathered metrics in a distributed run (whose chunks carry no callback)."""
+
+    def __init__(self, bar: Progress, log: MetricsLog, per_chunk: bool):
+        self.bar, self.log, self.per_chunk = bar, log, per_chunk
+        bar.last_eval = log.last_eval_return
+
+    def chunk(self, c, met, ev):
+        self.bar.last_eval = self.log.last_eval_return
+        if self.per_chunk:
+            self.bar.chunk(met)
+
+    def close(self):
+        self.bar.close()
+
+
+class _Events(Observer):
+    """The caller's ``events`` (``Event``): "metrics" after a chunk's metrics, "checkpoint" after its
+    checkpoint (the reliability tests' SIGKILLs come in here)."""
+
+    def __init__(self, events: Sequence[Event]):
+        self.events = events
+
+    def chunk(self, c, met, ev):
+        for event in self.events:
+            event("metrics", c)
+
+    def checkpoint(self, c):
+        for event in self.events:
+            event("checkpoint", c)
 
 
 def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress: bool = True,
@@ -89,128 +119,91 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
                  wrap_step: Optional[Callable[[Step], Step]] = None,
                  family: Optional[Callable] = None, loggers: Sequence[Callable] = ()) -> Dict[str, Any]:
     """Train all runs (``cfg.seeds`` seeds x the sweep points) at once, chunk by chunk
-    (``cfg.chunk_iterations``), writing the run
-    directory (under ``out_root``, or ``resume``) and a checkpoint after every chunk.
+    (``cfg.chunk_iterations``), writing the run directory (under ``out_root``, or ``resume``) and a
+    checkpoint after every chunk.
 
     ``resume``: an existing run directory to continue from its newest valid checkpoint (``cfg``
     must be that run's config; the CLI checks). ``events``: functions called after each chunk's
     metrics are written and after its checkpoint is saved (see ``Event``). ``wrap_step`` and
     ``family``: passed to ``Engine``. ``loggers``: factories ``make(run_dir, cfg, start_env_steps)``
-    of dashboards (``pemjax.loggers``) fed every chunk's metrics after ``metrics.jsonl``. Raises ``NonFiniteError`` when a loss, gradient or parameter stops being finite
-    (nothing of that chunk is saved) and ``CheckpointError`` for a damaged run directory.
+    of dashboards (``pemjax.loggers``) fed every chunk's metrics after ``metrics.jsonl``. Raises
+    ``NonFiniteError`` when a loss, gradient or parameter stops being finite (nothing of that chunk
+    is saved) and ``CheckpointError`` for a damaged run directory.
 
     Returns ``{"summary", "run_dir", "output": {"state", "metrics", "eval"}}``."""
-    # Host callbacks from inside a long CPU computation can hang with the CPU client's async
-    # dispatch (jax-ml/jax#25861); chunks are long compiled calls, so turn it off.
-    jax.config.update("jax_cpu_enable_async_dispatch", False)
-    t_start = time.perf_counter()
-    main = dist.is_main()   # in a distributed run only process 0 writes files, shows progress, logs
+    _cpu_callbacks_safe()
+    t_start, host = time.perf_counter(), Host()
     run_dir = Path(resume) if resume is not None else None
-    start = (ckpt.latest(run_dir / "checkpoints") or 0) if run_dir else 0
-    with dist.collective("start-up"):
-        start = dist.broadcast_int(start)   # process 0's view of the run directory decides
-    if start:
-        ckpt.verify(run_dir / "checkpoints", start)   # before anything is rewritten
-        wrote = ckpt.processes_of(run_dir / "checkpoints", start)
-        if wrote != dist.processes():
-            raise ConfigError(f"resume: checkpoint {start} of {run_dir} was written by {wrote} process"
-                              f"{'es' if wrote > 1 else ''} but this run has {dist.processes()}; resume it with "
-                              f"{wrote} process{'es' if wrote > 1 else ''}")
+    start = rundir.resume_point(run_dir, host)
     bar: Optional[Progress] = None   # opened once the run directory exists; the callback reads it then
-    # a distributed run's chunks carry no per-iteration callback (under a sharded jit it would run on
-    # device 0, moving every run's metrics there each iteration): its bar advances once per chunk
-    distributed = dist.processes() > 1
-    engine = Engine(cfg, callback=(lambda *a: bar(*a)) if progress and not distributed else None,
-                    wrap_step=wrap_step, family=family)
+    per_iteration = progress and not host.distributed   # a distributed chunk carries no host callback
+    engine = Engine(cfg, callback=(lambda *a: bar(*a)) if per_iteration else None, wrap_step=wrap_step, family=family)
     chunks = CompiledChunks(engine, run_sharding(cfg))   # env, networks, validation: fails before any file
-    check_memory(cfg, jax.eval_shape(chunks.init, seed_keys(cfg)))
-    if main:
+    check_memory(cfg, jax.eval_shape(chunks.init, seed_keys(cfg)), host.processes)
+    if host.main:
         for line in getattr(engine.algo, "notes", ()):   # e.g. what entropy_measure does to the bonus
             print(line, file=sys.stderr)
-    if run_dir is None and out_root is not None:
-        run_dir = new_run_dir(out_root, cfg) if main else None
-        if distributed:   # process 0's name for it, absolute: the other processes may start elsewhere
-            with dist.collective("start-up"):
-                run_dir = Path(dist.broadcast_text(str(run_dir.absolute()) if main else ""))
-        if main:
-            atomic_write(run_dir / "config.json", cfg.to_json())
+    run_dir = run_dir or rundir.create(out_root, cfg, host)
     ckpt_dir = run_dir / "checkpoints" if run_dir else None
     checkpointing = run_dir is not None and cfg.chunk_iterations > 0
-
-    keys, ids = seed_keys(cfg), run_ids(cfg)
-    state, meta = _restore(chunks, ckpt_dir, start, keys, cfg) if start else (chunks.init(keys), {})
-    log_path = run_dir / "metrics.jsonl" if run_dir else None
-    if main:   # on resume process 0 cuts the file back to the checkpoint; the others read it afterwards
-        log = MetricsLog(log_path, cfg.seeds, start, len(cfg.sweep_points()))
-    with dist.collective("start-up", run_dir):
-        dist.barrier("metrics log")
-    if not main:
-        log = MetricsLog(log_path, cfg.seeds, start, len(cfg.sweep_points()), write=False)
-    dashboards = ([make(run_dir, cfg, start * engine.algo.steps_per_iteration) for make in loggers]
-                  if run_dir and main else [])
-    if progress and main:
-        bar = Progress(cfg, engine.algo.steps_per_iteration, initial=start)
-        bar.last_eval = log.last_eval_return
+    keys, ids, steps = seed_keys(cfg), run_ids(cfg), engine.algo.steps_per_iteration
+    state, meta = rundir.restore(chunks, ckpt_dir, start, keys, run_sharding(cfg)) if start else (chunks.init(keys), {})
+    log = _metrics_log(run_dir, cfg, start, host)
+    logged = _Log(log)
+    observers = [_Guard(engine.algo.guarded, ckpt_dir, checkpointing, log.describe), logged]
+    if run_dir and host.main:
+        observers += [_Dashboard(make(run_dir, cfg, start * steps)) for make in loggers]
+    if progress and host.main:
+        bar = Progress(cfg, steps, initial=start)
+        observers.append(_Bar(bar, log, per_chunk=host.distributed))
+    observers.append(_Events(events))
     plan = chunk_plan(cfg, start)
-    run_s, n_done, mets = 0.0, 0, []
+    run_s, n_done = 0.0, 0
     try:
         for c, (n_blocks, rem) in enumerate(plan, 1):
             fn = chunks.compiled(state, ids, n_blocks, rem)   # compiles once per chunk shape
             t0 = time.perf_counter()
             state, met, ev = jax.block_until_ready(fn(state, ids))
-            if distributed:
-                with dist.collective(f"the metrics up to iteration {int(dist.local_first(state.iteration))}", run_dir):
-                    met, ev = dist.gather((met, ev))
-                run_s += time.perf_counter() - t0   # the chunk is done once every process's metrics are here
-            else:
-                run_s += time.perf_counter() - t0
-                met, ev = jax.device_get((met, ev))
-            guard.check(met, engine.algo.guarded, ckpt.latest(ckpt_dir) if checkpointing else None, ckpt_dir,
-                        log.describe)
-            log.append(met, ev)
-            for dashboard in dashboards:
-                dashboard.log_chunk(met, ev)
-            mets.append(met)
+            met, ev = host.fetch((met, ev), state.iteration, run_dir)   # every process's runs
+            run_s += time.perf_counter() - t0
             n_done += int(np.asarray(met["iteration"]).shape[1])
-            if bar is not None:
-                bar.last_eval = log.last_eval_return
-                if distributed:
-                    bar.chunk(met)
-            for event in events:
-                event("metrics", c)
+            for o in observers:
+                o.chunk(c, met, ev)
             if checkpointing:
-                it = int(dist.local_first(state.iteration))
-                with dist.collective(f"checkpoint {it}", run_dir):
-                    ckpt.save(ckpt_dir, it, state,
-                              {"run_time_s": meta.get("run_time_s", 0.0) + run_s,
-                               "compile_time_s": meta.get("compile_time_s", 0.0) + chunks.compile_time_s})
-                for event in events:
-                    event("checkpoint", c)
+                it = int(np.asarray(met["iteration"])[0, -1])
+                with host.collective(f"checkpoint {it}", run_dir):
+                    ckpt.save(ckpt_dir, it, state, {"run_time_s": meta.get("run_time_s", 0.0) + run_s,
+                                                    "compile_time_s": meta.get("compile_time_s", 0.0)
+                                                    + chunks.compile_time_s})
+                for o in observers:
+                    o.checkpoint(c)
     finally:
-        if bar is not None:
-            bar.close()
-        for dashboard in dashboards:
-            dashboard.close()
-
+        for o in observers:
+            o.close()
     ev = log.eval_arrays()
-    steps = engine.algo.steps_per_iteration
     summary = report.summary(
         cfg, ev, steps, wall_time_s=time.perf_counter() - t_start, compile_time_s=chunks.compile_time_s,
-        run_time_s=run_s,
-        # None when a resumed run had nothing left to do
-        steps_per_second=n_done * steps * cfg.num_runs / run_s if run_s > 0 else None,
-        resumed_from_iteration=start, chunks=len(plan), devices=jax.device_count(), processes=dist.processes(),
-        platform=jax.default_backend())
+        run_time_s=run_s, steps_per_second=n_done * steps * cfg.num_runs / run_s if run_s > 0 else None,
+        resumed_from_iteration=start, chunks=len(plan), devices=jax.device_count(), processes=host.processes,
+        platform=jax.default_backend())   # steps_per_second None: a resumed run had nothing left to do
     if run_dir:
-        import json
-
-        import flax.serialization
-        with dist.collective("the final parameters", run_dir):
-            params = dist.gather(jax.vmap(engine.algo.export)(state))
-        if main:
-            atomic_write(run_dir / "params.msgpack", flax.serialization.to_bytes(params))
-            atomic_write(run_dir / "summary.json", json.dumps(summary, indent=2))
-            if plot:
-                report.plot_curve(ev, cfg, run_dir / "curve.png")
-    metrics = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=1), *mets) if mets else {}
+        rundir.write_final(run_dir, host, jax.vmap(engine.algo.export)(state), summary, ev, cfg, plot)
+    metrics = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=1), *logged.chunks) if logged.chunks else {}
     return {"summary": summary, "run_dir": run_dir, "output": {"state": state, "metrics": metrics, "eval": ev}}
+
+
+def _cpu_callbacks_safe() -> None:
+    """Host callbacks from inside a long CPU computation can hang with the CPU client's async
+    dispatch (jax-ml/jax#25861); chunks are long compiled calls, so it is turned off."""
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
+
+
+def _metrics_log(run_dir: Optional[Path], cfg: Config, start: int, host: Host) -> MetricsLog:
+    """``metrics.jsonl``: process 0 cuts it back to the checkpoint on resume; the others read it
+    afterwards."""
+    path = run_dir / "metrics.jsonl" if run_dir else None
+    points = len(cfg.sweep_points())
+    log = MetricsLog(path, cfg.seeds, start, points) if host.main else None
+    with host.collective("start-up", run_dir):
+        host.barrier("metrics log")
+    return log if log is not None else MetricsLog(path, cfg.seeds, start, points, write=False)
