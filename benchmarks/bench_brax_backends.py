@@ -17,7 +17,7 @@ from typing import List, Optional
 
 from bench_env import ours  # the sibling script (this script's directory is first on sys.path)
 
-from pemjax.cliutil import OneLineParser
+from pemjax.cli.util import OneLineParser
 
 
 def main(argv: Optional[List[str]] = None) -> List[dict]:

@@ -30,8 +30,8 @@ from typing import Any, Dict, List
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pemjax.atomic import write_json  # noqa: E402
-from pemjax.cliutil import OneLineParser, failer  # noqa: E402
+from pemjax.host.atomic import write_json  # noqa: E402
+from pemjax.cli.util import OneLineParser, failer  # noqa: E402
 
 _fail = failer("bench_distributed")
 

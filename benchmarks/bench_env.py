@@ -184,7 +184,7 @@ def jaxmarl_peer(task: str, continuous: bool, sizes: List[int], steps: int, reps
                       "(install it in a separate venv and point the variable at its python)")
     cmd = [python, str(Path(__file__).resolve()), "--peer-jaxmarl", task, "--sizes", ",".join(map(str, sizes)),
            "--steps", str(steps), "--reps", str(reps)] + (["--actions", "continuous"] if continuous else [])
-    # the subprocess imports pemjax only for its argument parser (pemjax.cliutil): from the checkout
+    # the subprocess imports pemjax only for its argument parser (pemjax.cli.util): from the checkout
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if proc.returncode != 0:
@@ -232,7 +232,7 @@ def machine() -> Dict[str, Any]:
 
 
 def main(argv: Optional[List[str]] = None) -> dict:
-    from pemjax.cliutil import OneLineParser
+    from pemjax.cli.util import OneLineParser
 
     p = OneLineParser(prog="bench_env", description=__doc__.split("\n")[0])
     p.add_argument("--suite", choices=tuple(SUITES), default="default",
@@ -361,7 +361,7 @@ def main(argv: Optional[List[str]] = None) -> dict:
 
 
 def _write_report(out: Path, report: dict) -> None:
-    from pemjax.atomic import write_json
+    from pemjax.host.atomic import write_json
 
     write_json(out, report, default=float)  # atomic: a killed run leaves the previous report whole
 

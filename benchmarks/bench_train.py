@@ -46,7 +46,7 @@ EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
 if __name__ == "__main__" and "--eigen-threads" not in sys.argv and "xla_cpu_multi_thread_eigen" not in \
         os.environ.get("XLA_FLAGS", ""):
     # A guard: training calls once wedged on 2 cores, every thread idle (root cause, a batched LAPACK
-    # QR in the initializer, is fixed in pemjax/networks.py); single-threaded Eigen measured as fast
+    # QR in the initializer, is fixed in pemjax/core/networks.py); single-threaded Eigen measured as fast
     # here. Must be set before jax creates its CPU client.
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + EIGEN_FLAG).strip()
 
@@ -55,8 +55,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from pemjax.algorithms.registry import SPECS  # noqa: E402
-from pemjax.atomic import write_json  # noqa: E402
-from pemjax.cliutil import OneLineParser, comma_list, failer  # noqa: E402
+from pemjax.host.atomic import write_json  # noqa: E402
+from pemjax.cli.util import OneLineParser, comma_list, failer  # noqa: E402
 from pemjax.config import ALGOS, ConfigError, load_config, nest, parse_override  # noqa: E402
 from pemjax.train import make_train  # noqa: E402
 

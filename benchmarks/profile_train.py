@@ -26,7 +26,7 @@ import os
 import sys
 import time
 
-from pemjax.cliutil import OneLineParser, failer
+from pemjax.cli.util import OneLineParser, failer
 
 fail = failer("profile_train")
 

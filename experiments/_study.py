@@ -5,7 +5,7 @@ a row (final deterministic-evaluation value over seeds with its 95% CI, the curv
 
 A script imports it as a sibling module (its own directory is first on ``sys.path``) before it
 imports jax or pemjax, so that ``single_threaded_eigen`` can set ``XLA_FLAGS`` first: nothing here
-imports jax or pemjax at module level. Argument errors use ``pemjax.cliutil`` (``failer``,
+imports jax or pemjax at module level. Argument errors use ``pemjax.cli.util`` (``failer``,
 ``OneLineParser``), which imports neither jax nor the trainer.
 """
 from __future__ import annotations
@@ -29,7 +29,7 @@ def label(algo: str) -> str:
 
 def single_threaded_eigen() -> None:
     """A guard for the 2-core development machine: training calls once wedged there (root cause, a
-    batched LAPACK QR in the initializer, is fixed in pemjax/networks.py); single-threaded Eigen
+    batched LAPACK QR in the initializer, is fixed in pemjax/core/networks.py); single-threaded Eigen
     measured as fast. Call before jax creates its CPU client; an explicit XLA_FLAGS setting wins."""
     if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
@@ -70,7 +70,7 @@ def add_common_arguments(p: argparse.ArgumentParser, name: str, default_steps: s
 
 def check_common_arguments(a: argparse.Namespace, fail: Callable[[str], None], envs, example: str) -> None:
     """Checks and converts the flags of ``add_common_arguments`` in place (one-line errors)."""
-    from pemjax.cliutil import comma_list
+    from pemjax.cli.util import comma_list
     from pemjax.config import ALGOS
 
     a.steps = parse_steps(a.steps, fail, example=example)
@@ -116,7 +116,7 @@ def unfinished_run(cfg, runs_root: Path) -> Optional[Path]:
     """The newest run directory under ``runs_root`` that trained exactly ``cfg`` (its ``config.json``
     says so), stopped before the end (no ``summary.json``) and has a valid checkpoint to go on from;
     None when there is none. A study cut short in the middle of a cell continues that run."""
-    from pemjax import checkpoint as ckpt
+    from pemjax.host import checkpoint as ckpt
 
     want = json.loads(cfg.to_json())
     found = []
@@ -138,8 +138,8 @@ def train_row(cfg, runs_root: Path, progress: bool, curve_key: str, extra_curves
     ``runs_root`` (``unfinished_run``) is resumed from its newest checkpoint instead of starting
     over (bitwise the same result); ``wall_s`` is then this invocation's part and the row says
     ``resumed_from_iteration``."""
-    from pemjax.runner import run_training
-    from pemjax.stats import mean_ci95
+    from pemjax.host.runner import run_training
+    from pemjax.analysis.stats import mean_ci95
 
     resume = unfinished_run(cfg, runs_root)
     if resume is not None:
@@ -162,7 +162,7 @@ def train_row(cfg, runs_root: Path, progress: bool, curve_key: str, extra_curves
 
 def plot_mean_ci(ax, row: Dict[str, Any], curve_key: str) -> None:
     """One algorithm's eval curve on ``ax``: mean over seeds with its 95% CI band."""
-    from pemjax.stats import mean_ci95
+    from pemjax.analysis.stats import mean_ci95
 
     x = np.asarray(row["curve_env_steps"])
     mean, ci = mean_ci95(np.asarray(row[f"curve_{curve_key}"]), axis=0)  # [seeds, evals]
@@ -178,7 +178,7 @@ def plot_panels(rows, curve_key: str, decorate: Callable[[Any, str], None], path
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pemjax.atomic import save_figure
+    from pemjax.host.atomic import save_figure
 
     env_names = list(dict.fromkeys(r["env"] for r in rows))
     fig, axes = plt.subplots(1, len(env_names), figsize=(5.5 * len(env_names), 4), dpi=110, squeeze=False)
@@ -222,7 +222,7 @@ def merge_rows(sources: Sequence[Tuple[str, Sequence[Dict[str, Any]]]], fail: Ca
     ``final_per_seed`` of ``curve_key`` recomputed over all of them, ``wall_s`` / ``compile_s`` summed
     over the parts (each part trained alone) and ``parts`` (each part's source, seeds, wall time,
     steps/s and run directory)."""
-    from pemjax.stats import mean_ci95
+    from pemjax.analysis.stats import mean_ci95
 
     cells: Dict[tuple, list] = {}
     for name, rows in sources:
@@ -270,7 +270,7 @@ def pem_comparisons(finals: Dict[Tuple[str, str], np.ndarray], envs: Sequence[st
     P(PEM+X's final > X's) with its stratified-bootstrap 95% CI and the difference of the mean
     finals, per env and over all of ``envs`` that have both (stratified); with ``paper`` (``{env:
     {algo: (final, ...)}}``) also the paper's difference of finals."""
-    from pemjax.stats import probability_of_improvement_ci
+    from pemjax.analysis.stats import probability_of_improvement_ci
 
     algos = {a for _, a in finals}
     out = []
@@ -325,7 +325,7 @@ if __name__ == "__main__":
 
     if sys.argv[1:2] != ["--portable"] or len(sys.argv) < 3:
         sys.exit("usage: python experiments/_study.py --portable RESULT.json ...")
-    from pemjax.atomic import write_json
+    from pemjax.host.atomic import write_json
 
     for name in sys.argv[2:]:
         write_json(name, make_portable(json.loads(Path(name).read_text())))

@@ -32,10 +32,10 @@ from typing import Any, Dict, List, Optional, Tuple
 import numpy as np
 
 import _study  # the sibling module: this script's directory is first on sys.path
-from pemjax.atomic import atomic_write, save_figure, write_json
-from pemjax.cliutil import OneLineParser, failer
+from pemjax.host.atomic import atomic_write, save_figure, write_json
+from pemjax.cli.util import OneLineParser, failer
 from pemjax.config import config_from_dict
-from pemjax.stats import mean_ci95, probability_of_improvement_ci
+from pemjax.analysis.stats import mean_ci95, probability_of_improvement_ci
 
 fail = failer("entropy_noise")
 

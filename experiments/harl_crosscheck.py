@@ -21,8 +21,8 @@ import numpy as np
 
 import _study  # the sibling module: this script's directory is first on sys.path
 
-from pemjax.cliutil import OneLineParser  # noqa: E402
-from pemjax.stats import mean_ci95  # noqa: E402
+from pemjax.cli.util import OneLineParser  # noqa: E402
+from pemjax.analysis.stats import mean_ci95  # noqa: E402
 
 RESULTS = _study.ROOT / "experiments" / "results"
 ALGOS = ("happo", "hatrpo", "mappo")
@@ -93,7 +93,7 @@ def plot(cells, harl, paper, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pemjax.atomic import save_figure
+    from pemjax.host.atomic import save_figure
 
     fig, axes = plt.subplots(1, len(ALGOS), figsize=(5 * len(ALGOS), 4), dpi=110, sharey=True)
     for ax, algo in zip(axes, ALGOS):

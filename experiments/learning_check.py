@@ -1,6 +1,6 @@
 """Learning check: HAPPO and PEM+HAPPO on spread and reference (continuous, HARL's MPE defaults).
 
-For every (env, algo) one ``pemjax.runner.run_training`` call trains all seeds at once (outputs
+For every (env, algo) one ``pemjax.host.runner.run_training`` call trains all seeds at once (outputs
 under ``runs/learning_check/<time>_<env>_<algo>/``). Then: a table of the final deterministic
 evaluation team return (mean +- 95% CI over seeds) against the target, ``learning_check.json``
 and ``learning_check.png`` (eval curves, mean +- 95% CI, both algorithms per env).
@@ -26,8 +26,8 @@ import _study  # the sibling module: this script's directory is first on sys.pat
 if __name__ == "__main__":
     _study.single_threaded_eigen()
 
-from pemjax.atomic import write_json  # noqa: E402
-from pemjax.cliutil import OneLineParser, failer  # noqa: E402
+from pemjax.host.atomic import write_json  # noqa: E402
+from pemjax.cli.util import OneLineParser, failer  # noqa: E402
 from pemjax.config import load_config  # noqa: E402
 
 #: final eval team return to reach (mean over seeds) on v3, the learning check's own targets

@@ -23,8 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pemjax.atomic import write_json
-from pemjax.cliutil import OneLineParser
+from pemjax.host.atomic import write_json
+from pemjax.cli.util import OneLineParser
 
 POLICIES = ("zero", "random")
 DEFAULT_ENVS = ("halfcheetah_6x1", "ant_4x2")
@@ -75,7 +75,7 @@ def parse_args(argv: Optional[List[str]] = None):
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    from pemjax.stats import mean_ci95
+    from pemjax.analysis.stats import mean_ci95
 
     a = parse_args(argv)
     tasks = a.envs

@@ -1,6 +1,6 @@
 """MA-MuJoCo study: HAPPO, PEM+HAPPO and MAPPO on halfcheetah_6x1 and ant_4x2 (brax, CPU budget).
 
-For every (task, algo) one ``pemjax.runner.run_training`` call trains all seeds at once (outputs
+For every (task, algo) one ``pemjax.host.runner.run_training`` call trains all seeds at once (outputs
 under ``runs/mamujoco_study/<time>_<task>_<algo>/``) with the task's defaults from
 ``pemjax/configs/<task>.toml`` (HARL's tuned MA-MuJoCo HAPPO settings, see mamujoco.toml) and only
 the budget changed. Then: a table of the final deterministic evaluation team return (mean ± 95%
@@ -41,8 +41,8 @@ import _study  # the sibling module: this script's directory is first on sys.pat
 if __name__ == "__main__":
     _study.single_threaded_eigen()
 
-from pemjax.atomic import write_json  # noqa: E402
-from pemjax.cliutil import OneLineParser, failer  # noqa: E402
+from pemjax.host.atomic import write_json  # noqa: E402
+from pemjax.cli.util import OneLineParser, failer  # noqa: E402
 from pemjax.config import load_config  # noqa: E402
 
 TASKS = ("halfcheetah_6x1", "ant_4x2", "halfcheetah_2x3", "walker2d_2x3", "hopper_3x1", "humanoid_9|8")

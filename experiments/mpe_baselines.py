@@ -24,9 +24,9 @@ import numpy as np
 
 import envs
 from envs.mpe.baselines import ACTIONS, OPTIMUM_MODES, SCRIPTED, VERSIONS, reference_optimal_returns, team_returns
-from pemjax.atomic import write_json
-from pemjax.cliutil import OneLineParser, comma_list, failer
-from pemjax.stats import mean_ci95
+from pemjax.host.atomic import write_json
+from pemjax.cli.util import OneLineParser, comma_list, failer
+from pemjax.analysis.stats import mean_ci95
 
 
 def measure(names: List[str], versions: List[str], actions: List[str], episodes: int, seed: int,

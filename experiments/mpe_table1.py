@@ -48,10 +48,10 @@ if __name__ == "__main__":
     _study.single_threaded_eigen()
 
 from pemjax.algorithms import algos_for, family_of  # noqa: E402
-from pemjax.atomic import write_json  # noqa: E402
-from pemjax.cliutil import OneLineParser, failer  # noqa: E402
+from pemjax.host.atomic import write_json  # noqa: E402
+from pemjax.cli.util import OneLineParser, failer  # noqa: E402
 from pemjax.config import load_config  # noqa: E402
-from pemjax.stats import iqm_ci, mean_ci95  # noqa: E402
+from pemjax.analysis.stats import iqm_ci, mean_ci95  # noqa: E402
 
 ENVS = ("spread", "reference")
 #: the paper's Table 1 (Final, Mean, Std) on PettingZoo 1.22's simple_spread_v2 / simple_reference_v2,

@@ -37,10 +37,10 @@ import _study  # the sibling module: this script's directory is first on sys.pat
 if __name__ == "__main__":
     _study.single_threaded_eigen()
 
-from pemjax.atomic import save_figure, write_json  # noqa: E402
-from pemjax.cliutil import OneLineParser, comma_list, failer  # noqa: E402
+from pemjax.host.atomic import save_figure, write_json  # noqa: E402
+from pemjax.cli.util import OneLineParser, comma_list, failer  # noqa: E402
 from pemjax.config import ConfigError, load_config  # noqa: E402
-from pemjax.stats import iqm_ci, mean_ci95, probability_of_improvement_ci  # noqa: E402
+from pemjax.analysis.stats import iqm_ci, mean_ci95, probability_of_improvement_ci  # noqa: E402
 
 MODES = ("off", "paper", "pnm", "gradient")
 BETA_REF = 0.9

@@ -28,8 +28,8 @@ import jax
 import jax.numpy as jnp
 
 from pemjax import entropy_term, pem_gradient, pem_init
-from pemjax.atomic import save_figure
-from pemjax.cliutil import OneLineParser
+from pemjax.host.atomic import save_figure
+from pemjax.cli.util import OneLineParser
 
 SCALAR_MODES = {"off": ("off", "paper"), "paper": ("scalar", "paper"), "pnm": ("scalar", "pnm")}
 

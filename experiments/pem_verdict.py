@@ -10,7 +10,7 @@ CI, the seeds per algorithm a CI half-width of at most the paper's gain would ne
 spread) and their cost in environment steps.
 
 For every cell: the reliability across time of Chan et al. (2020) per seed from its evaluation
-curve (``pemjax.stats``: dispersion = IQR of the differences between evaluations, short-term
+curve (``pemjax.analysis.stats``: dispersion = IQR of the differences between evaluations, short-term
 risk = CVaR of the drops, long-term risk = CVaR of the drawdown; larger = less reliable), mean ±
 95% CI over seeds, and PEM minus base with a bootstrap 95% CI.
 
@@ -30,9 +30,9 @@ import numpy as np
 
 import _study  # the sibling module: this script's directory is first on sys.path
 
-from pemjax.atomic import write_json  # noqa: E402
-from pemjax.cliutil import OneLineParser, failer  # noqa: E402
-from pemjax.stats import (RELIABILITY, bootstrap_ci, detectable_difference, mean_ci95, mean_difference,  # noqa: E402
+from pemjax.host.atomic import write_json  # noqa: E402
+from pemjax.cli.util import OneLineParser, failer  # noqa: E402
+from pemjax.analysis.stats import (RELIABILITY, bootstrap_ci, detectable_difference, mean_ci95, mean_difference,  # noqa: E402
                           probability_of_improvement_ci, seeds_for_half_width, welch_diff_ci)
 
 RESULTS = _study.ROOT / "experiments" / "results"

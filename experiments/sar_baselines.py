@@ -15,7 +15,7 @@ import jax
 import envs
 from envs.sar.baselines import SAR_NAMES, evaluate
 from envs.sar.scripted import scripted_policy
-from pemjax.stats import mean_ci95
+from pemjax.analysis.stats import mean_ci95
 
 
 def main(argv=None) -> int:

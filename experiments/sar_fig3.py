@@ -3,7 +3,7 @@ beside the paper's baselines (MASAC continuous; DDQN and QMIX discrete) and HAPP
 with the env options of the SAR config switched off one at a time (variants), beside the scripted
 and random policies.
 
-Every cell (env, algo, variant) is one ``pemjax.runner.run_training`` call that trains all seeds at
+Every cell (env, algo, variant) is one ``pemjax.host.runner.run_training`` call that trains all seeds at
 once (outputs under ``runs/sar_fig3/``) with the env's defaults from ``pemjax/configs/<env>.toml``;
 only the budget, the seeds and the variant's env keywords change. Variants: ``default`` (the config
 file as it is: nearest-first victim slots and potential-based shaping), ``no-shaping`` (shaping
@@ -40,10 +40,10 @@ import _study  # the sibling module: this script's directory is first on sys.pat
 if __name__ == "__main__":
     _study.single_threaded_eigen()
 
-from pemjax.atomic import write_json  # noqa: E402
-from pemjax.cliutil import OneLineParser, comma_list, failer  # noqa: E402
+from pemjax.host.atomic import write_json  # noqa: E402
+from pemjax.cli.util import OneLineParser, comma_list, failer  # noqa: E402
 from pemjax.config import ALGOS, ConfigError, load_config  # noqa: E402
-from pemjax.stats import mean_ci95  # noqa: E402
+from pemjax.analysis.stats import mean_ci95  # noqa: E402
 
 ENVS = ("sar", "sar_discrete", "sar_swarm")
 DEFAULT_ENVS = ("sar", "sar_discrete")
@@ -222,7 +222,7 @@ def plot_diagnostics(rows, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pemjax.atomic import save_figure
+    from pemjax.host.atomic import save_figure
 
     env_names = list(dict.fromkeys(r["env"] for r in rows))
     fig, axes = plt.subplots(len(DIAGNOSTICS), len(env_names), figsize=(5.5 * len(env_names), 2.6 * len(DIAGNOSTICS)),

@@ -38,10 +38,10 @@ import _study  # the sibling module: this script's directory is first on sys.pat
 if __name__ == "__main__":
     _study.single_threaded_eigen()
 
-from pemjax.atomic import write_json  # noqa: E402
-from pemjax.cliutil import OneLineParser, failer  # noqa: E402
+from pemjax.host.atomic import write_json  # noqa: E402
+from pemjax.cli.util import OneLineParser, failer  # noqa: E402
 from pemjax.config import load_config  # noqa: E402
-from pemjax.stats import mean_ci95  # noqa: E402
+from pemjax.analysis.stats import mean_ci95  # noqa: E402
 
 ENVS = ("protoss_5v5", "terran_5v5")
 #: the paper's Table 2 (Final, Mean, Std) on SMACv2 protoss_5_vs_5 / terran_5_vs_5, from its text
@@ -124,7 +124,7 @@ def plot_curves(rows: Sequence[Dict[str, Any]], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pemjax.atomic import save_figure
+    from pemjax.host.atomic import save_figure
 
     maps = list(dict.fromkeys(r["env"] for r in rows))
     fig, axes = plt.subplots(2, len(maps), figsize=(5.5 * len(maps), 7), dpi=110, squeeze=False)

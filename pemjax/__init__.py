@@ -1,5 +1,5 @@
 """pemjax: pure-JAX multi-agent PPO with Policy Entropy Manipulation."""
-from pemjax.pem import (
+from pemjax.core.pem import (
     PEM_MODES,
     PEM_ROLES,
     PEMGradientState,

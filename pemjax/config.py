@@ -18,7 +18,7 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple
 
 from pemjax.algorithms import ALGOS, SPECS, spec  # one definition each: the algorithms' facts
 from pemjax.algorithms.actor import ENTROPY_MEASURES  # the on-policy entropy measures
-from pemjax.pem import PEM_MODES, PEM_ROLES  # and the PEM module's modes and roles
+from pemjax.core.pem import PEM_MODES, PEM_ROLES  # and the PEM module's modes and roles
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 

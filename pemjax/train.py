@@ -12,7 +12,7 @@ the protocol in ``pemjax.algorithms.base``) and owns everything generic:
 
 ``make_train(cfg)`` is the whole run as one chunk: ``jax.jit(jax.vmap(make_train(cfg)))(keys)``.
 The CLI runs the same chunk function over several chunks so that it can checkpoint between them
-(``CompiledChunks``, ``pemjax.runner``).
+(``CompiledChunks``, ``pemjax.host.runner``).
 """
 from __future__ import annotations
 
@@ -208,7 +208,7 @@ def make_train(cfg: Config, callback: Optional[Callback] = None, family: Optiona
     ``eval_iteration``. ``callback(kind, seed_index, metrics)`` (kind "iter" or "eval") is invoked
     host-side through ``jax.debug.callback`` if given; it must not affect results. On CPU, set
     ``jax.config.update("jax_cpu_enable_async_dispatch", False)`` when using a callback (as
-    ``pemjax.runner`` does): callbacks from a long-running CPU computation can otherwise hang
+    ``pemjax.host.runner`` does): callbacks from a long-running CPU computation can otherwise hang
     (jax-ml/jax#25861). ``family``: see ``Engine``."""
     engine = Engine(cfg, callback=callback, family=family)
     chunk = engine.chunk(*divmod(engine.cfg.num_iterations, engine.every))
@@ -257,7 +257,7 @@ class CompiledChunks:
         self.engine = engine
         hp = engine.hparams()
         if sharding is not None and hp:
-            from pemjax.devices import put_on
+            from pemjax.host.devices import put_on
             hp = put_on(hp, sharding)
         self.hp = hp
         # every input and output has the run axis first: with a sharding, pin all of them to it, so

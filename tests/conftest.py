@@ -65,8 +65,8 @@ def heterogeneous_actor_set(continuous: bool, shared: bool, hidden=(16,)):
     only its first 4 entries and agent 1 without its last action: the small masked actor set the
     update tests share."""
     import numpy as np
-    from pemjax.networks import Actor, Policy
-    from pemjax.rollout import ActorSet
+    from pemjax.core.networks import Actor, Policy
+    from pemjax.core.rollout import ActorSet
 
     n, obs_dim, act_dim = 3, 6, 4
     obs_mask = np.ones((n, obs_dim), bool)

@@ -8,10 +8,10 @@ import optax
 import pytest
 
 from conftest import heterogeneous_actor_set
-from pemjax import distributions as D
+from pemjax.core import distributions as D
 from pemjax.algorithms import ActorUpdate, critic_loss, haa2c_actor_objective, happo_actor_objective
 from pemjax.config import load_config
-from pemjax.rollout import gae
+from pemjax.core.rollout import gae
 
 
 def test_happo_objective_matches_loop():
@@ -167,7 +167,7 @@ def test_pem_clock_counts_each_agents_gradient_steps():
 
 
 def test_orthogonal_init_is_sign_corrected_qr_without_lapack():
-    from pemjax.networks import orthogonal
+    from pemjax.core.networks import orthogonal
     for shape in [(18, 128), (128, 128), (128, 5)]:
         key = jax.random.PRNGKey(shape[0] + shape[1])
         w = np.asarray(orthogonal(2.0)(key, shape))
@@ -188,7 +188,7 @@ def test_orthogonal_init_is_sign_corrected_qr_without_lapack():
 
 
 def test_value_norm_is_debiased_ema():
-    from pemjax import valuenorm as VN
+    from pemjax.core import valuenorm as VN
     rng = np.random.default_rng(5)
     s = VN.valuenorm_init()
     m = sq = d = 0.0

@@ -292,7 +292,7 @@ def test_a_study_cell_cut_short_resumes_its_run_from_the_checkpoint(tmp_path):
     at the checkpoint, every evaluation in the row; a finished run or another config is not resumed."""
     study = _load("experiments/_study.py")
     from pemjax.config import load_config
-    from pemjax.runner import run_training
+    from pemjax.host.runner import run_training
     cfg = load_config("spread", "happo", {"total_steps": 48, "num_envs": 2, "rollout_len": 8, "hidden": [8],
                                           "eval_every": 1, "eval_episodes": 2, "checkpoint_every": 1})
     runs = tmp_path / "runs"
@@ -541,7 +541,7 @@ def test_merge_rows_orders_seeds_and_refuses_mismatched_parts():
 def test_pem_verdict_and_harl_crosscheck_on_results(tmp_path, capsys):
     """The verdict's numbers are the stats module's on the result's per-seed finals and curves; the
     HARL figure and table come from the committed results (nothing is trained)."""
-    from pemjax.stats import dispersion_across_time, welch_diff_ci
+    from pemjax.analysis.stats import dispersion_across_time, welch_diff_ci
     rng = np.random.default_rng(0)
     steps = [100_000 * (i + 1) for i in range(20)]
     curves = {a: (rng.normal(size=(6, 20)).cumsum(axis=1) - 90.0 + off).tolist()

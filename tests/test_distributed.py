@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from conftest import start_cli
-from pemjax import checkpoint as ckpt
+from pemjax.host import checkpoint as ckpt
 from pemjax.cli import main as cli_main
 
 SMALL = {"num_envs": 4, "rollout_len": 10, "eval_every": 2, "eval_episodes": 2, "hidden": [16],
@@ -256,7 +256,7 @@ def test_bad_distributed_settings_are_one_line(argv, needle, capsys, tmp_path):
 
 
 def test_env_variables_name_the_process(monkeypatch):
-    from pemjax import distributed as dist
+    from pemjax.host import distributed as dist
     monkeypatch.setenv("JAX_NUM_PROCESSES", "two")
     with pytest.raises(dist.DistributedError, match="JAX_NUM_PROCESSES='two' is not an integer"):
         dist.initialize("127.0.0.1:1")
@@ -317,7 +317,7 @@ def test_process_killed_while_the_other_computes_stops_it_within_the_heartbeat(t
 def test_only_lost_peers_become_peer_lost(monkeypatch):
     """What the runtime says when the other side is gone becomes ``PeerLost`` (one line naming the
     fix); a process's own failure (a full disk) passes through unchanged."""
-    from pemjax import distributed as dist
+    from pemjax.host import distributed as dist
     monkeypatch.setattr(dist, "processes", lambda: 2)
     gloo = ValueError("UNKNOWN: Gloo AllGather failed: [external/gloo/gloo/transport/tcp/pair.cc:547] "
                       "Connection closed by peer [127.0.0.1]:19348\nmore")

@@ -5,7 +5,7 @@ import dataclasses
 
 from conftest import ROOT
 from pemjax.config import Config, PEMConfig
-from pemjax.options import BEGIN, END, block, field_docs
+from pemjax.cli.options import BEGIN, END, block, field_docs
 
 
 def test_usage_holds_the_generated_option_reference():

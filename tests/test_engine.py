@@ -9,12 +9,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pemjax import checkpoint as ckpt
+from pemjax.host import checkpoint as ckpt
 from pemjax.algorithms import ACTION_SPACE, ALGOS
 from pemjax.algorithms.base import Algorithm
 from pemjax.config import load_config
-from pemjax.guard import NonFiniteError
-from pemjax.runner import run_training
+from pemjax.host.guard import NonFiniteError
+from pemjax.host.runner import run_training
 from pemjax.train import CompiledChunks, Engine, chunk_plan, make_train
 
 
@@ -124,7 +124,7 @@ def test_host_loop_writes_checkpoints_and_resumes_any_family(tmp_path):
 
 
 def test_nan_guard_names_the_familys_guarded_metric():
-    from pemjax.guard import check
+    from pemjax.host.guard import check
 
     class Poisoned(Counter):
         poison_at = 3

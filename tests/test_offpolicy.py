@@ -18,8 +18,8 @@ from conftest import start_cli
 from pemjax.algorithms.agent_nets import polyak
 from pemjax.algorithms.offpolicy import OffPolicy
 from pemjax.config import ConfigError, load_config
-from pemjax.networks import QMixer
-from pemjax.runner import run_training
+from pemjax.core.networks import QMixer
+from pemjax.host.runner import run_training
 from pemjax.train import make_env, make_train
 
 TINY = {"total_steps": 240, "num_envs": 4, "train_interval": 10, "buffer_size": 200, "replay_batch_size": 16,
@@ -584,7 +584,7 @@ def test_sigkilled_with_a_filled_buffer_and_resumed_is_bitwise(tmp_path):
 def test_nan_guard_stops_an_off_policy_run_with_the_last_good_checkpoint(tmp_path, capsys):
     """A ``wrap_step`` makes seed 1's critics NaN just before iteration 5: the guard names the
     critic loss at iteration 5, seed 1; the checkpoints up to iteration 4 stay and nothing final is written."""
-    from pemjax import checkpoint as ckpt
+    from pemjax.host import checkpoint as ckpt
     from pemjax.cli import main as cli_main
 
     def wrap(step):

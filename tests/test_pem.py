@@ -1,4 +1,4 @@
-"""PEM (pemjax/pem.py) against the identities of its contract (docs/PEM.md, "The contract") and
+"""PEM (pemjax/core/pem.py) against the identities of its contract (docs/PEM.md, "The contract") and
 loops written from the contract's text.
 
 The references below are plain Python written from the contract, not from the implementation:

@@ -10,7 +10,7 @@ import pytest
 import pemjax
 from conftest import ROOT
 from pemjax.config import ConfigError, load_config
-from pemjax.runner import run_training
+from pemjax.host.runner import run_training
 
 pytest.importorskip("mpe2")
 

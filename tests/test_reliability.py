@@ -22,10 +22,10 @@ import numpy as np
 import pytest
 
 from conftest import start_cli
-from pemjax import checkpoint as ckpt
-from pemjax.atomic import atomic_write
+from pemjax.host import checkpoint as ckpt
+from pemjax.host.atomic import atomic_write
 from pemjax.cli import main as cli_main
-from pemjax.metrics_log import MetricsLog
+from pemjax.host.metrics_log import MetricsLog
 
 # happo: the sequential update draws a fresh agent permutation per iteration from the carried key,
 # so resuming must restore the key exactly. 6 iterations = 3 chunks of 2 (one eval block each).

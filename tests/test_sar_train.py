@@ -85,7 +85,7 @@ def _check_eval(ev, cfg, n_victims=6):
 @pytest.mark.parametrize("env,algo", [("sar", "pem_happo"), pytest.param("sar_discrete", "pem_mappo",
                                                                           marks=pytest.mark.slow)])
 def test_run_training_on_sar(env, algo, tmp_path):
-    from pemjax.runner import run_training
+    from pemjax.host.runner import run_training
     # checkpoint_every=0: one chunk, no checkpoints (the runner's own tests cover those)
     cfg = load_config(env, algo, {**TINY, "seeds": 2, "checkpoint_every": 0})
     res = run_training(cfg, out_root=tmp_path, progress=False, plot=False)

@@ -17,7 +17,7 @@ from envs.smac.baselines import main as baselines_main, run_episodes, wilson
 from envs.wrappers import wrap_for_training
 from pemjax.algorithms import algos_for
 from pemjax.config import load_config
-from pemjax.rollout import rollout
+from pemjax.core.rollout import rollout
 from pemjax.train import Engine, make_env
 
 MAPS = ("protoss_5v5", "terran_5v5")

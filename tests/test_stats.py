@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from pemjax.stats import mean_ci95, t_critical_95
+from pemjax.analysis.stats import mean_ci95, t_critical_95
 
 
 @pytest.mark.parametrize("df,table", [(1, 12.706), (2, 4.303), (3, 3.182), (4, 2.776), (7, 2.365), (30, 2.042),
@@ -29,13 +29,13 @@ def test_mean_ci95_is_t_times_standard_error():
 
 
 def test_iqm_is_the_mean_of_the_middle_half():
-    from pemjax.stats import iqm
+    from pemjax.analysis.stats import iqm
     assert iqm([1, 2, 3, 4, 5, 6, 7, 100]) == pytest.approx(np.mean([3, 4, 5, 6]))   # 8 runs: drop 2 each side
     assert iqm([[1, 10], [2, 20], [3, 30], [4, 40]]) == pytest.approx(np.mean([3, 4, 10, 20]))  # runs x tasks pooled
 
 
 def test_probability_of_improvement_counts_pairs_and_ties():
-    from pemjax.stats import probability_of_improvement as poi
+    from pemjax.analysis.stats import probability_of_improvement as poi
     # pairs (x, y): (2,1) win, (2,4) loss, (3,1) win, (3,4) loss -> 0.5
     assert poi([2, 3], [1, 4]) == pytest.approx(0.5)
     assert poi([5, 6], [1, 2]) == 1.0 and poi([1, 2], [5, 6]) == 0.0
@@ -47,7 +47,7 @@ def test_probability_of_improvement_counts_pairs_and_ties():
 
 
 def test_bootstrap_cis_are_seeded_contain_the_estimate_and_collapse_for_constants():
-    from pemjax.stats import iqm, iqm_ci, probability_of_improvement_ci
+    from pemjax.analysis.stats import iqm, iqm_ci, probability_of_improvement_ci
     rng = np.random.default_rng(0)
     x, y = rng.normal(1.0, 1.0, 8), rng.normal(0.0, 1.0, 8)
     est, (lo, hi) = iqm_ci(x)
@@ -92,7 +92,7 @@ def test_bootstrap_cis_equal_the_enumerated_bootstrap_distribution(case):
     """The percentile CIs of ``iqm_ci`` / ``probability_of_improvement_ci`` against the exact
     bootstrap distribution, enumerated over every resample of small score sets (chosen so that
     2.5% and 97.5% fall well inside one atom of it: the sampled quantile is then that atom)."""
-    from pemjax.stats import iqm, iqm_ci, probability_of_improvement, probability_of_improvement_ci
+    from pemjax.analysis.stats import iqm, iqm_ci, probability_of_improvement, probability_of_improvement_ci
 
     x1, y1 = [0.0, 1.0, 3.0, 7.0], [16.0, 12.0, 15.0]
     x2, y2 = [[17.0, 15.0], [22.0, 2.0], [27.0, 13.0]], [[13.0, 28.0], [1.0, 12.0]]
@@ -120,7 +120,7 @@ def test_vectorized_bootstraps_equal_the_one_by_one_loop(tasks, monkeypatch):
     """``iqm`` and ``probability_of_improvement`` are bootstrapped on blocks of resamples; any other
     statistic (here the same functions behind a lambda) one resample at a time. Same draws, same
     values: the intervals are equal exactly, also when the blocks do not divide ``n_boot``."""
-    from pemjax import stats as st
+    from pemjax.analysis import stats as st
     rng = np.random.default_rng(7)
     x, y = rng.normal(size=(7, tasks)).round(1), rng.normal(size=(5, tasks)).round(1)   # rounding: ties
     loop_iqm = st.bootstrap_ci(lambda a: st.iqm(a), x, n_boot=301, seed=5)
@@ -137,7 +137,7 @@ def test_vectorized_bootstraps_equal_the_one_by_one_loop(tasks, monkeypatch):
 def test_welch_ci_matches_scipys_welch_test():
     from scipy import stats as S
 
-    from pemjax.stats import welch_diff_ci
+    from pemjax.analysis.stats import welch_diff_ci
     rng = np.random.default_rng(4)
     x, y = rng.normal(-80, 5, size=8), rng.normal(-82, 3, size=11)
     diff, (lo, hi) = welch_diff_ci(x, y)
@@ -153,7 +153,7 @@ def test_detectable_difference_has_the_power_it_claims():
     of trials; with many runs it tends to (z_0.975 + z_0.8) x se; zero spread needs no difference."""
     from scipy import stats as S
 
-    from pemjax.stats import detectable_difference
+    from pemjax.analysis.stats import detectable_difference
     n_x, n_y, sd_x, sd_y = 8, 8, 5.0, 4.0
     delta = detectable_difference(sd_x, sd_y, n_x, n_y)
     rng = np.random.default_rng(0)
@@ -170,7 +170,7 @@ def test_detectable_difference_has_the_power_it_claims():
 def test_seeds_for_half_width_is_the_smallest_group_that_reaches_it():
     from scipy import stats as S
 
-    from pemjax.stats import seeds_for_half_width
+    from pemjax.analysis.stats import seeds_for_half_width
     half = lambda n, sd: S.t.ppf(0.975, 2 * n - 2) * sd * math.sqrt(2 / n)
     n = seeds_for_half_width(5.5, 1.9)
     assert half(n, 5.5) <= 1.9 < half(n - 1, 5.5)
@@ -180,7 +180,7 @@ def test_seeds_for_half_width_is_the_smallest_group_that_reaches_it():
 def test_reliability_metrics_by_hand():
     """Chan et al.'s dispersion across time (IQR of the differences), short-term risk (CVaR of the
     drops) and long-term risk (CVaR of the drawdown), on curves worked out by hand."""
-    from pemjax.stats import RELIABILITY, dispersion_across_time, long_term_risk, short_term_risk
+    from pemjax.analysis.stats import RELIABILITY, dispersion_across_time, long_term_risk, short_term_risk
     curve = np.array([0.0, 2.0, 1.0, 4.0, 3.0, 5.0])
     # differences [2, -1, 3, -1, 2]: sorted [-1, -1, 2, 2, 3], quartiles -1 and 2
     assert dispersion_across_time(curve).tolist() == [3.0]

@@ -119,7 +119,7 @@ def test_compare_table_figure_and_refusals(logged_run, tmp_path, capsys):
     finals = [r["eval_return"] for r in logged_run["rows"] if r["iteration"] == 20]
     assert f"{np.mean(finals):.2f} ±" in table[0]
     # the reliability table: the first run's metrics over its seeds' curves, the other's difference
-    from pemjax.stats import RELIABILITY, mean_ci95
+    from pemjax.analysis.stats import RELIABILITY, mean_ci95
     evals = sorted((r["seed"], r["iteration"], r["eval_return"]) for r in logged_run["rows"] if "eval_return" in r)
     seeds = sorted({s for s, _, _ in evals})
     curve = np.array([[v for s, _, v in evals if s == seed] for seed in seeds])

@@ -132,7 +132,7 @@ def test_config_errors_are_config_errors():
 def test_seed_offset_gives_the_keys_those_seeds_have_in_a_larger_call():
     """Seeds 2-4 trained alone (``seed_offset=2``) get exactly the keys of seeds 2-4 of a five-seed
     call, for every base seed and sweep tiling; offset 0 is the keys as they always were."""
-    from pemjax.devices import seed_keys
+    from pemjax.host.devices import seed_keys
 
     for base in (0, 7):
         full = np.asarray(seed_keys(load_config("spread", "happo", {"seeds": 5, "seed": base})))
@@ -149,7 +149,7 @@ def test_seed_offset_gives_the_keys_those_seeds_have_in_a_larger_call():
 _SHARD_SCRIPT = r"""
 import json, sys, jax, numpy as np
 from pemjax.config import load_config
-from pemjax.devices import seed_keys
+from pemjax.host.devices import seed_keys
 from pemjax.train import make_train
 cfg = load_config("spread", "happo", json.loads(sys.argv[1]))
 keys = seed_keys(cfg)

@@ -11,7 +11,7 @@ from jax.flatten_util import ravel_pytree
 from pemjax.algorithms.trpo import (TrustRegionUpdate, conjugate_gradient, fisher_vector_product, gauss_newton_fvp,
                                    trust_region_step)
 from pemjax.config import ConfigError, load_config
-from pemjax.networks import Actor, Policy
+from pemjax.core.networks import Actor, Policy
 from conftest import heterogeneous_actor_set
 
 STEP = dict(damping=0.1, cg_iters=10, cg_residual_tol=1e-10, ls_step=10, backtrack_coeff=0.8, accept_ratio=0.5)

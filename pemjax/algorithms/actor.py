@@ -21,11 +21,11 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from pemjax import pem as P
+from pemjax.core import pem as P
 from pemjax.algorithms.losses import OBJECTIVES
 from pemjax.algorithms.minibatch import shuffled_minibatches
 from pemjax.algorithms.registry import spec
-from pemjax.rollout import ActorSet
+from pemjax.core.rollout import ActorSet
 
 #: how the objective's entropy is measured over a minibatch (``Config.entropy_measure``)
 ENTROPY_MEASURES = ("mean", "minibatch_sum")

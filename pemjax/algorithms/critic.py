@@ -10,10 +10,10 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from pemjax import valuenorm as VN
+from pemjax.core import valuenorm as VN
 from pemjax.algorithms.losses import critic_loss
 from pemjax.algorithms.minibatch import shuffled_minibatches
-from pemjax.networks import Critic
+from pemjax.core.networks import Critic
 
 
 @dataclass(frozen=True)

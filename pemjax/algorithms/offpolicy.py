@@ -32,7 +32,7 @@ from pemjax.algorithms.qlearning import QLearning
 from pemjax.algorithms.registry import spec
 from pemjax.algorithms.sac import SAC
 from pemjax.algorithms.td3 import TD3
-from pemjax.rollout import team_reward
+from pemjax.core.rollout import team_reward
 
 if TYPE_CHECKING:
     from pemjax.config import Config

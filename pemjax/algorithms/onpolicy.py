@@ -17,13 +17,13 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from pemjax import valuenorm as VN
+from pemjax.core import valuenorm as VN
 from pemjax.algorithms.actor import ActorUpdate, entropy_note
 from pemjax.algorithms.critic import CriticUpdate
 from pemjax.algorithms.registry import spec
 from pemjax.algorithms.trpo import TrustRegionUpdate
-from pemjax.networks import Actor, Critic, Policy
-from pemjax.rollout import ActorSet, episode_stats, gae, rollout
+from pemjax.core.networks import Actor, Critic, Policy
+from pemjax.core.rollout import ActorSet, episode_stats, gae, rollout
 
 if TYPE_CHECKING:
     from pemjax.config import Config

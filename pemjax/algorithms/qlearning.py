@@ -7,7 +7,7 @@ actions of heterogeneous agents) and, for environments that have them, the per-s
 - DDQN (independent learners on the team reward): ``y_i = r + gamma (1 - terminated)
   Q'_i(o'_i, argmax_a Q_i(o'_i, a))``; loss ``mean_i mse(Q_i(o_i, a_i), y_i)``.
 - QMIX (Rashid et al., 2018): ``Q_tot = mixer(Q_1(o_1, a_1), ..., Q_N(o_N, a_N); s)``, monotonic
-  in every ``Q_i`` (``pemjax.networks.QMixer``); ``y = r + gamma (1 - terminated) Q'_tot(s',
+  in every ``Q_i`` (``pemjax.core.networks.QMixer``); ``y = r + gamma (1 - terminated) Q'_tot(s',
   [Q'_i(o'_i, argmax_a Q_i(o'_i, a))]_i)``; loss ``mse(Q_tot, y)``. The mixer has a target too.
   With ``mixer = "vdn"`` the mixer is the sum ``Q_tot = sum_i Q_i`` (VDN, Sunehag et al., 2018).
 
@@ -41,9 +41,9 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from pemjax import distributions as D
+from pemjax.core import distributions as D
 from pemjax.algorithms.agent_nets import AgentMLP, polyak
-from pemjax.networks import PlainMLP, QMixer
+from pemjax.core.networks import PlainMLP, QMixer
 
 
 def td_loss(err, delta):

@@ -32,9 +32,9 @@ import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
-from pemjax import pem as P
+from pemjax.core import pem as P
 from pemjax.algorithms.actor import entropy_scale, measured_entropy
-from pemjax.rollout import ActorSet
+from pemjax.core.rollout import ActorSet
 
 Array = jax.Array
 

@@ -8,7 +8,7 @@ value beats the first row's (Mann-Whitney over seed pairs) with its bootstrap CI
 environments (name or keywords) or different step budgets are refused: their numbers are not on
 one scale. ``--out`` also draws the curves, mean ± 95% CI bands.
 
-A second table is each row's reliability across time (``pemjax.stats``: dispersion, short-term and
+A second table is each row's reliability across time (``pemjax.analysis.stats``: dispersion, short-term and
 long-term risk of every seed's evaluation curve; larger = less reliable) as mean ± 95% CI over
 seeds, and its difference from the first row's with a bootstrap 95% CI.
 """
@@ -21,7 +21,7 @@ from typing import Any, Dict, List, Optional, Sequence
 import numpy as np
 
 from pemjax.config import ConfigError, config_from_dict
-from pemjax.stats import RELIABILITY, bootstrap_ci, iqm_ci, mean_ci95, mean_difference, probability_of_improvement_ci
+from pemjax.analysis.stats import RELIABILITY, bootstrap_ci, iqm_ci, mean_ci95, mean_difference, probability_of_improvement_ci
 
 
 def load_evals(run_dir: Path, metric: str) -> Dict[str, Any]:
@@ -128,7 +128,7 @@ def plot(rows: List[Dict[str, Any]], metric: str, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pemjax.atomic import save_figure
+    from pemjax.host.atomic import save_figure
 
     fig, ax = plt.subplots(figsize=(6.5, 4), dpi=110)
     for row in rows:

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pemjax import distributions as D
+from pemjax.core import distributions as D
 
 _ACT = {"relu": nn.relu, "tanh": nn.tanh}
 

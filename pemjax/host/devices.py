@@ -1,5 +1,5 @@
 """Where the runs of a training live: one run per (sweep point, seed), the run axis sharded across
-the devices (of every process, in a distributed run: ``pemjax.distributed``). Run r is sweep point
+the devices (of every process, in a distributed run: ``pemjax.host.distributed``). Run r is sweep point
 r // seeds and seed r % seeds; every point uses the same per-seed keys (common random numbers), so
 a point's seed s equals a separate run of that seed."""
 from __future__ import annotations
@@ -32,7 +32,7 @@ def put_on(values, sharding):
     """Host or local ``values`` (equal on every process) placed on ``sharding``: ``device_put`` in
     one process, each process's own slices of a global array in a distributed run."""
     if jax.process_count() > 1:
-        from pemjax.distributed import to_global
+        from pemjax.host.distributed import to_global
         return to_global(jax.device_get(values), sharding)
     return jax.device_put(values, sharding)
 

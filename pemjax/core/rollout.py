@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pemjax.networks import Critic, Policy, agent_input_mask, with_agent_ids
+from pemjax.core.networks import Critic, Policy, agent_input_mask, with_agent_ids
 
 
 @dataclass(frozen=True)

@@ -1,11 +1,11 @@
 """The host loop of a training run: chunks of the engine, and after each one the observers that
 look at its metrics (NaN guard, metrics log, dashboards, progress, the caller's events), then its
 checkpoint; at the end the summary, parameters and curve. Every file is written atomically
-(``pemjax.atomic``). The runs are the config's seeds, times its sweep points (``pemjax.devices``).
-What differs in a distributed run (``pemjax.distributed``) sits behind its ``Host``: every process
+(``pemjax.host.atomic``). The runs are the config's seeds, times its sweep points (``pemjax.host.devices``).
+What differs in a distributed run (``pemjax.host.distributed``) sits behind its ``Host``: every process
 runs this loop on its share of the runs, each chunk's metrics are gathered to all of them, and
 process 0 alone writes the run directory (checkpoints: every process its shards). The run
-directory's naming, resume checks and final files are ``pemjax.rundir``'s."""
+directory's naming, resume checks and final files are ``pemjax.host.rundir``'s."""
 from __future__ import annotations
 
 import sys
@@ -16,15 +16,15 @@ from typing import Any, Callable, Dict, Optional, Sequence
 import jax
 import numpy as np
 
-from pemjax import checkpoint as ckpt
-from pemjax import guard, report, rundir
+from pemjax.host import checkpoint as ckpt
+from pemjax.host import guard, report, rundir
 from pemjax.config import Config
-from pemjax.devices import check_memory, run_ids, run_sharding, seed_keys
-from pemjax.distributed import Host
-from pemjax.guard import NonFiniteError
-from pemjax.metrics_log import MetricsLog
-from pemjax.progress import Progress
-from pemjax.rundir import new_run_dir
+from pemjax.host.devices import check_memory, run_ids, run_sharding, seed_keys
+from pemjax.host.distributed import Host
+from pemjax.host.guard import NonFiniteError
+from pemjax.host.metrics_log import MetricsLog
+from pemjax.host.progress import Progress
+from pemjax.host.rundir import new_run_dir
 from pemjax.train import CompiledChunks, Engine, Step, chunk_plan
 
 __all__ = ["NonFiniteError", "new_run_dir", "run_training"]
@@ -126,7 +126,7 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
     must be that run's config; the CLI checks). ``events``: functions called after each chunk's
     metrics are written and after its checkpoint is saved (see ``Event``). ``wrap_step`` and
     ``family``: passed to ``Engine``. ``loggers``: factories ``make(run_dir, cfg, start_env_steps)``
-    of dashboards (``pemjax.loggers``) fed every chunk's metrics after ``metrics.jsonl``. Raises
+    of dashboards (``pemjax.host.loggers``) fed every chunk's metrics after ``metrics.jsonl``. Raises
     ``NonFiniteError`` when a loss, gradient or parameter stops being finite (nothing of that chunk
     is saved) and ``CheckpointError`` for a damaged run directory.
 

@@ -12,8 +12,8 @@ import os
 import sys
 from pathlib import Path
 
-from pemjax.checkpoint import CheckpointError
-from pemjax.cliutil import OneLineParser
+from pemjax.host.checkpoint import CheckpointError
+from pemjax.cli.util import OneLineParser
 from pemjax.config import ALGOS, ConfigError, load_config, nest, parse_override
 
 
@@ -168,7 +168,7 @@ def _join(args) -> None:
         if given:
             raise ConfigError(f"{given[0]} only applies to a distributed run; add --distributed")
         return
-    from pemjax import distributed as dist
+    from pemjax.host import distributed as dist
     try:
         dist.initialize(args.coordinator, args.num_processes, args.process_id,
                         heartbeat_timeout=dist.HEARTBEAT_TIMEOUT_S if args.heartbeat_timeout is None
@@ -187,9 +187,9 @@ def _train(args, **run_kwargs) -> int:
     if args.print_config:
         print(cfg.to_json())
         return 0
-    from pemjax import loggers as L
-    from pemjax.distributed import PEER_LOST_STATUS, PeerLost, is_main
-    from pemjax.runner import NonFiniteError, run_training
+    from pemjax.host import loggers as L
+    from pemjax.host.distributed import PEER_LOST_STATUS, PeerLost, is_main
+    from pemjax.host.runner import NonFiniteError, run_training
     for name in args.loggers if is_main() else ():   # a missing extra: one line before anything is built
         L.check_available(name)
     makers = []
@@ -239,7 +239,7 @@ def _train(args, **run_kwargs) -> int:
 
 
 def main(argv=None, **run_kwargs) -> int:
-    """``run_kwargs`` (``events``, ``wrap_step``) go to ``pemjax.runner.run_training`` for
+    """``run_kwargs`` (``events``, ``wrap_step``) go to ``pemjax.host.runner.run_training`` for
     ``train``: the extension points a program that drives the CLI can hook into."""
     args = build_parser().parse_args(argv)
     if args.command == "train" and args.distributed:
@@ -257,7 +257,7 @@ def _exit_distributed(run) -> int:
     except BaseException:
         traceback.print_exc()
         rc = 1
-    from pemjax.distributed import joined
+    from pemjax.host.distributed import joined
     if rc != 0 and joined():
         sys.stdout.flush()
         sys.stderr.flush()
@@ -272,11 +272,11 @@ def _main(args, run_kwargs) -> int:
         if args.command == "render":
             return _render(args)
         if args.command == "options":
-            from pemjax.options import reference
+            from pemjax.cli.options import reference
             print(reference())
             return 0
         if args.command == "compare":
-            from pemjax.compare import compare
+            from pemjax.cli.compare import compare
             print(compare([Path(d) for d in args.run_dirs], args.metric, Path(args.out) if args.out else None))
             if args.out:
                 print(f"wrote {args.out}")

@@ -6,9 +6,9 @@ from typing import Any, Dict
 
 import numpy as np
 
-from pemjax.atomic import save_figure
+from pemjax.host.atomic import save_figure
 from pemjax.config import Config
-from pemjax.stats import mean_ci95
+from pemjax.analysis.stats import mean_ci95
 
 
 def _finals(ev: Dict[str, np.ndarray], rows) -> Dict[str, Any]:

@@ -21,7 +21,7 @@ from typing import Any, Dict, List, Optional, Tuple
 
 import jax
 
-from pemjax.atomic import write_json
+from pemjax.host.atomic import write_json
 
 MANIFEST_FORMAT = 1
 KEEP = 2  # newest valid checkpoints kept; older ones are deleted after each save
@@ -74,7 +74,7 @@ def save(ckpt_dir: Path, iteration: int, state: Any, meta: Dict[str, Any]) -> Pa
     and prunes, and every process returns only after the manifest exists."""
     import orbax.checkpoint as ocp
 
-    from pemjax import distributed as dist
+    from pemjax.host import distributed as dist
 
     ckpt_dir = Path(ckpt_dir).absolute()
     path = ckpt_dir / str(iteration)

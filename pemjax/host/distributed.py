@@ -1,7 +1,7 @@
 """One training over several processes (and hosts) with JAX's multi-process runtime.
 
 Every process runs the same program (``python -m pemjax train ... --distributed``); together they
-see one global device mesh, and the run axis (seeds x sweep points, ``pemjax.devices``) is sharded
+see one global device mesh, and the run axis (seeds x sweep points, ``pemjax.host.devices``) is sharded
 over all of its devices. Each process computes its own runs; after every chunk the chunk's metrics
 and evaluations (a few kB) are gathered to every process, and process 0 alone writes the run
 directory. Checkpoints are written by orbax, each process its own shards, into the same directory:

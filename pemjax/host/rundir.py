@@ -1,6 +1,6 @@
 """A run directory: its name, what a resume checks before anything is rewritten, and the files
 written at the end (``params.msgpack``, ``summary.json``, ``curve.png``). In a distributed run
-process 0 alone writes; every function here takes the run's ``Host`` (``pemjax.distributed``)."""
+process 0 alone writes; every function here takes the run's ``Host`` (``pemjax.host.distributed``)."""
 from __future__ import annotations
 
 import json
@@ -10,9 +10,9 @@ from typing import Any, Dict, Optional, Tuple
 
 import jax
 
-from pemjax import checkpoint as ckpt
-from pemjax import report
-from pemjax.atomic import atomic_write
+from pemjax.host import checkpoint as ckpt
+from pemjax.host import report
+from pemjax.host.atomic import atomic_write
 from pemjax.config import Config, ConfigError
 
 
@@ -73,7 +73,7 @@ def write_final(run_dir: Path, host, params: Any, summary: Dict[str, Any], ev, c
 
 def restore(chunks, ckpt_dir: Path, start: int, keys, sharding) -> Tuple[Any, Dict[str, Any]]:
     """The stacked state of checkpoint ``start`` and its meta, onto the run's seed sharding."""
-    from pemjax import distributed as dist
+    from pemjax.host import distributed as dist
 
     target = ckpt.abstract_like(jax.eval_shape(chunks.init, keys), sharding)
     state, meta = ckpt.restore(ckpt_dir, start, target)

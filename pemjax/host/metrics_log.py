@@ -9,8 +9,8 @@ from typing import Any, Dict, Optional
 
 import numpy as np
 
-from pemjax.atomic import atomic_append, atomic_write
-from pemjax.checkpoint import CheckpointError
+from pemjax.host.atomic import atomic_append, atomic_write
+from pemjax.host.checkpoint import CheckpointError
 
 
 def jsonable(x: Any) -> Any:

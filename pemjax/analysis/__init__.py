@@ -1,0 +1,1 @@
+"""pemjax.analysis: statistics over seeds and the comparison of runs."""

@@ -1,0 +1,1 @@
+"""pemjax.core: the device math every family uses: PEM, networks, distributions, rollouts and GAE, value normalisation."""
