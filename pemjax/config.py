@@ -12,6 +12,7 @@ import itertools
 import json
 import math
 import tomllib
+import typing
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Tuple
@@ -305,7 +306,7 @@ def _fail(key: str, value: Any, allowed: str) -> None:
 
 def _coerce(key: str, value: Any, typ: Any) -> Any:
     """Coerce CLI/TOML values to the field's type; wrong types are a ConfigError."""
-    if typ in (int, "int"):
+    if typ is int:
         if isinstance(value, bool):
             _fail(key, value, "expected an integer")
         if isinstance(value, float) and value.is_integer():
@@ -321,52 +322,54 @@ def _coerce(key: str, value: Any, typ: Any) -> Any:
         if not isinstance(value, int):
             _fail(key, value, "expected an integer")
         return value
-    if typ in (float, "float"):
+    if typ is float:
         if isinstance(value, bool):
             _fail(key, value, "expected a number")
         try:
             return float(value)
         except (TypeError, ValueError):
             _fail(key, value, "expected a number")
-    if typ in (bool, "bool"):
+    if typ is bool:
         if isinstance(value, bool):
             return value
         if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
             return value.lower() in ("true", "1", "yes")
         _fail(key, value, "expected true or false")
-    if typ in (str, "str"):
+    if typ is str:
         if not isinstance(value, str):
             _fail(key, value, "expected a string")
         return value
     return value
 
 
-_TYPES = {"int": int, "float": float, "bool": bool, "str": str}
+def _field_types(cls) -> Dict[str, Any]:
+    """Each field's type (``Optional[X]`` -> ``X``) from the dataclass's resolved annotations."""
+    out = {}
+    for name, hint in typing.get_type_hints(cls).items():
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        out[name] = args[0] if typing.get_origin(hint) is typing.Union and len(args) == 1 else hint
+    return out
 
 
-def _field_type(f) -> Any:
-    t = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
-    t = t.replace("Optional[", "").rstrip("]")
-    return _TYPES.get(t, t)
-
-
-def _apply(base, overrides: Mapping[str, Any], prefix: str = ""):
-    """Return ``base`` with ``overrides`` applied; unknown keys are a ConfigError."""
-    names = {f.name: f for f in fields(base)}
+def apply_overrides(base, overrides: Mapping[str, Any], prefix: str = ""):
+    """``base`` (a ``Config`` or ``PEMConfig``) with ``overrides`` applied (nested tables for
+    ``pem`` / ``env_kwargs`` / ``sweep``; values coerced to each field's type); unknown keys and
+    wrong types are a ConfigError. Not validated: see ``validate``."""
+    names = [f.name for f in fields(base)]
+    types = _field_types(type(base))
     changes: Dict[str, Any] = {}
     for key, value in overrides.items():
         full = prefix + key
         if key not in names:
             valid = ", ".join(prefix + n for n in names)
             raise ConfigError(f"config: unknown key {full!r}; valid keys: {valid}")
-        f = names[key]
         if key == "pem":
             if isinstance(value, PEMConfig):
                 changes[key] = value
                 continue
             if not isinstance(value, Mapping):
                 _fail(full, value, "expected a table of pem.* keys")
-            changes[key] = _apply(getattr(base, key) if not changes.get(key) else changes[key], value, "pem.")
+            changes[key] = apply_overrides(getattr(base, key) if not changes.get(key) else changes[key], value, "pem.")
         elif key == "env_kwargs":
             if not isinstance(value, Mapping):
                 _fail(full, value, "expected a table of environment keywords")
@@ -387,7 +390,7 @@ def _apply(base, overrides: Mapping[str, Any], prefix: str = ""):
         elif key in ("beta0", "checkpoint_every") and value is None:
             changes[key] = None
         else:
-            changes[key] = _coerce(full, value, _field_type(f))
+            changes[key] = _coerce(full, value, types[key])
     return dataclasses.replace(base, **changes)
 
 
@@ -412,7 +415,9 @@ def _parse_sweep(value: Any) -> Dict[str, Tuple[float, ...]]:
 
 def validate(cfg: Config) -> Config:
     """Raise ConfigError naming the first impossible value. Cheap: imports envs only. With a sweep,
-    every point of its grid is checked."""
+    every point of its grid is checked. The keys are checked section by section (``SECTIONS``):
+    the environment, the common keys, the on-policy and trust-region keys, the off-policy family's
+    (for its algorithms), and ``pem.*``."""
     if cfg.sweep:
         _parse_sweep(dict(cfg.sweep))
         for point in cfg.sweep_points():
@@ -422,6 +427,32 @@ def validate(cfg: Config) -> Config:
                 at = ", ".join(f"{k}={v:g}" for k, v in point.items())
                 raise ConfigError(f"{e} (at sweep point {at})") from None
         return cfg
+    env = _validate_env(cfg)
+    _validate_common(cfg)
+    _validate_trust_region(cfg)
+    if spec(cfg.algo).family == "offpolicy":
+        _validate_offpolicy(cfg, env)
+    _validate_onpolicy(cfg)
+    _validate_pem(cfg.pem)
+    return cfg
+
+
+def _positive_ints(cfg, keys) -> None:
+    for key in keys:
+        if getattr(cfg, key) < 1:
+            _fail(key, getattr(cfg, key), "must be a positive integer (>= 1)")
+
+
+def _finite(cfg, keys, strict: bool) -> None:
+    """Each key a finite number > 0 (``strict``) or >= 0."""
+    for key in keys:
+        v = getattr(cfg, key)
+        if not ((v > 0 if strict else v >= 0) and math.isfinite(v)):
+            _fail(key, v, f"must be a finite number {'>' if strict else '>='} 0")
+
+
+def _validate_env(cfg: Config):
+    """The environment and its keywords (the env checks its own values); returns the env."""
     import envs
 
     if cfg.env not in envs.registered():
@@ -440,63 +471,61 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"config: env_kwargs.shape_gamma={env.shape_gamma:g} differs from gamma={cfg.gamma:g}: "
                           f"the potential-based shaping then changes which policies are optimal; set "
                           f"env_kwargs.shape_gamma={cfg.gamma:g} (or turn the shaping off)")
+    return env
+
+
+def _validate_common(cfg: Config) -> None:
+    """The keys every algorithm reads: the algorithm, the budget, seeds, environments, evaluation,
+    networks, the optimisers' shared settings, checkpoints."""
     if cfg.algo not in ALGOS:
         _fail("algo", cfg.algo, f"valid algorithms: {', '.join(ALGOS)}")
-    for key in ("seeds", "total_steps", "num_envs", "rollout_len", "ppo_epoch", "num_minibatch",
-                "critic_epoch", "critic_num_minibatch", "eval_every", "eval_episodes"):
-        v = getattr(cfg, key)
-        if v < 1:
-            _fail(key, v, "must be a positive integer (>= 1)")
+    _positive_ints(cfg, ("seeds", "total_steps", "num_envs", "rollout_len", "ppo_epoch", "num_minibatch",
+                         "critic_epoch", "critic_num_minibatch", "eval_every", "eval_episodes"))
     if cfg.seed_offset < 0:
         _fail("seed_offset", cfg.seed_offset, "must be an integer >= 0 (the index of the first seed)")
-    for key in ("actor_lr", "critic_lr", "adam_eps", "max_grad_norm", "huber_delta", "std_x_coef", "std_y_coef",
-                "kl_threshold"):
-        v = getattr(cfg, key)
-        if not (v > 0 and math.isfinite(v)):
-            _fail(key, v, "must be a finite number > 0")
-    for key in ("ls_step", "cg_iters"):
-        if getattr(cfg, key) < 1:
-            _fail(key, getattr(cfg, key), "must be a positive integer (>= 1)")
-    if not (0 < cfg.backtrack_coeff < 1):
-        _fail("backtrack_coeff", cfg.backtrack_coeff, "must lie in (0, 1)")
-    for key in ("accept_ratio", "cg_damping", "cg_residual_tol"):
-        v = getattr(cfg, key)
-        if not (v >= 0 and math.isfinite(v)):
-            _fail(key, v, "must be a finite number >= 0")
-    if spec(cfg.algo).family == "offpolicy":
-        _validate_offpolicy(cfg, env)
-    if spec(cfg.algo).learner == "trust_region" and cfg.pem.mode == "gradient":
-        _fail("pem.mode", cfg.pem.mode, "hatrpo takes one trust-region step on a scalar objective: use off or scalar")
-    if not (0 < cfg.clip < 1):
-        _fail("clip", cfg.clip, "must lie in (0, 1)")
+    _finite(cfg, ("actor_lr", "critic_lr", "adam_eps", "max_grad_norm", "huber_delta", "std_x_coef", "std_y_coef",
+                  "kl_threshold"), strict=True)
     for key in ("gamma", "gae_lambda"):
         v = getattr(cfg, key)
         if not (0 <= v <= 1):
             _fail(key, v, "must lie in [0, 1]")
-    if not (cfg.entropy_coef >= 0 and math.isfinite(cfg.entropy_coef)):
-        _fail("entropy_coef", cfg.entropy_coef, "must be a finite number >= 0")
-    if cfg.entropy_measure not in ENTROPY_MEASURES:
-        _fail("entropy_measure", cfg.entropy_measure, f"valid: {', '.join(ENTROPY_MEASURES)}")
-    if not (cfg.value_loss_coef >= 0 and math.isfinite(cfg.value_loss_coef)):
-        _fail("value_loss_coef", cfg.value_loss_coef, "must be a finite number >= 0")
     if cfg.checkpoint_every is not None and (cfg.checkpoint_every < 0 or cfg.checkpoint_every % cfg.eval_every):
         _fail("checkpoint_every", cfg.checkpoint_every,
               f"must be 0 (no checkpoints) or a positive multiple of eval_every={cfg.eval_every}")
     if cfg.num_iterations * cfg.iteration_steps >= 2**31:  # step counters are int32 on device
         _fail("total_steps", cfg.total_steps, "must stay below 2**31 env steps per seed (int32 counters)")
-    if cfg.batch_size % cfg.num_minibatch:
-        _fail("num_minibatch", cfg.num_minibatch,
-              f"must divide the batch num_envs*rollout_len = {cfg.batch_size}")
-    if cfg.batch_size % cfg.critic_num_minibatch:
-        _fail("critic_num_minibatch", cfg.critic_num_minibatch,
-              f"must divide the batch num_envs*rollout_len = {cfg.batch_size}")
     if not cfg.hidden or any(h < 1 for h in cfg.hidden):
         _fail("hidden", list(cfg.hidden), "must be a non-empty list of positive layer widths")
     if cfg.activation not in ACTIVATIONS:
         _fail("activation", cfg.activation, f"valid: {', '.join(ACTIVATIONS)}")
     if cfg.reward_reduce not in ("mean", "sum"):
         _fail("reward_reduce", cfg.reward_reduce, "valid: mean, sum")
-    p = cfg.pem
+
+
+def _validate_trust_region(cfg: Config) -> None:
+    """HATRPO's step (``kl_threshold`` is checked with the common positive numbers)."""
+    _positive_ints(cfg, ("ls_step", "cg_iters"))
+    if not (0 < cfg.backtrack_coeff < 1):
+        _fail("backtrack_coeff", cfg.backtrack_coeff, "must lie in (0, 1)")
+    _finite(cfg, ("accept_ratio", "cg_damping", "cg_residual_tol"), strict=False)
+    if spec(cfg.algo).learner == "trust_region" and cfg.pem.mode == "gradient":
+        _fail("pem.mode", cfg.pem.mode, "hatrpo takes one trust-region step on a scalar objective: use off or scalar")
+
+
+def _validate_onpolicy(cfg: Config) -> None:
+    """The on-policy family's objective, entropy term, critic loss and minibatches."""
+    if not (0 < cfg.clip < 1):
+        _fail("clip", cfg.clip, "must lie in (0, 1)")
+    _finite(cfg, ("entropy_coef",), strict=False)
+    if cfg.entropy_measure not in ENTROPY_MEASURES:
+        _fail("entropy_measure", cfg.entropy_measure, f"valid: {', '.join(ENTROPY_MEASURES)}")
+    _finite(cfg, ("value_loss_coef",), strict=False)
+    for key in ("num_minibatch", "critic_num_minibatch"):
+        if cfg.batch_size % getattr(cfg, key):
+            _fail(key, getattr(cfg, key), f"must divide the batch num_envs*rollout_len = {cfg.batch_size}")
+
+
+def _validate_pem(p: "PEMConfig") -> None:
     if p.mode not in PEM_MODES:
         _fail("pem.mode", p.mode, f"valid modes: {', '.join(PEM_MODES)}")
     if p.roles not in PEM_ROLES:
@@ -507,10 +536,10 @@ def validate(cfg: Config) -> Config:
         _fail("pem.beta0", p.beta0, "must lie in [0, 1] (or be omitted to use pem.beta)")
     if not math.isfinite(p.coef):
         _fail("pem.coef", p.coef, "must be a finite number")
-    return cfg
 
 
 def _validate_offpolicy(cfg: Config, env) -> None:
+    """The off-policy family's replay, targets, exploration and learners (for its algorithms only)."""
     (needs,) = spec(cfg.algo).action_spaces   # each off-policy algorithm trains on one
     if (needs == "continuous") != bool(env.continuous):
         _fail("algo", cfg.algo, f"needs {needs} actions but {cfg.env} is set to "
@@ -521,10 +550,8 @@ def _validate_offpolicy(cfg: Config, env) -> None:
     if cfg.entropy_measure != "mean":
         _fail("entropy_measure", cfg.entropy_measure, f"measures the on-policy family's entropy term; {cfg.algo} "
                                                       f"has none (use mean)")
-    for key in ("buffer_size", "replay_batch_size", "train_interval", "update_per_train", "policy_freq",
-                "mixer_embed", "hypernet_hidden"):
-        if getattr(cfg, key) < 1:
-            _fail(key, getattr(cfg, key), "must be a positive integer (>= 1)")
+    _positive_ints(cfg, ("buffer_size", "replay_batch_size", "train_interval", "update_per_train", "policy_freq",
+                         "mixer_embed", "hypernet_hidden"))
     if cfg.mixer not in ("qmix", "vdn"):
         _fail("mixer", cfg.mixer, "must be qmix (the monotonic hypernetwork mixer) or vdn (the sum)")
     if cfg.mixer != "qmix" and cfg.algo != "qmix":
@@ -545,12 +572,9 @@ def _validate_offpolicy(cfg: Config, env) -> None:
     for key in ("polyak", "epsilon_start", "epsilon_finish"):
         if not 0 <= getattr(cfg, key) <= 1:
             _fail(key, getattr(cfg, key), "must lie in [0, 1]")
-    for key in ("expl_noise", "policy_noise", "noise_clip", "td_huber_delta", "q_weight_decay", "target_softmax_beta"):
-        if not (getattr(cfg, key) >= 0 and math.isfinite(getattr(cfg, key))):
-            _fail(key, getattr(cfg, key), "must be a finite number >= 0")
-    for key in ("alpha", "alpha_lr", "mixer_init_scale", "reward_scale", "q_adam_eps"):
-        if not (getattr(cfg, key) > 0 and math.isfinite(getattr(cfg, key))):
-            _fail(key, getattr(cfg, key), "must be a finite number > 0")
+    _finite(cfg, ("expl_noise", "policy_noise", "noise_clip", "td_huber_delta", "q_weight_decay",
+                  "target_softmax_beta"), strict=False)
+    _finite(cfg, ("alpha", "alpha_lr", "mixer_init_scale", "reward_scale", "q_adam_eps"), strict=True)
 
 
 def env_defaults(env: str) -> Dict[str, Any]:
@@ -585,22 +609,22 @@ def load_config(env: str = "spread", algo: str = "pem_happo", overrides: Optiona
     """Resolve a config: defaults < env file < algorithm defaults < the env file's ``[algo.<name>]``
     table < overrides; then validate."""
     cfg = Config()
-    cfg = _apply(cfg, {"env": env, "algo": algo})
+    cfg = apply_overrides(cfg, {"env": env, "algo": algo})
     file_values = env_defaults(env)
     algo_specific = file_values.pop("algo", {}) if isinstance(file_values.get("algo"), Mapping) else {}
-    cfg = _apply(cfg, file_values)
+    cfg = apply_overrides(cfg, file_values)
     if algo in ALGO_DEFAULTS:
-        cfg = _apply(cfg, ALGO_DEFAULTS[algo])
+        cfg = apply_overrides(cfg, ALGO_DEFAULTS[algo])
     if algo in algo_specific:
-        cfg = _apply(cfg, algo_specific[algo])
+        cfg = apply_overrides(cfg, algo_specific[algo])
     if overrides:
-        cfg = _apply(cfg, overrides)
+        cfg = apply_overrides(cfg, overrides)
     return validate(cfg) if check else cfg
 
 
 def config_from_dict(d: Mapping[str, Any]) -> Config:
     """Rebuild a Config from ``Config.to_dict()`` output (e.g. a run's config.json)."""
-    return validate(_apply(Config(), dict(d)))
+    return validate(apply_overrides(Config(), dict(d)))
 
 
 def parse_override(text: str) -> Tuple[str, Any]:

@@ -132,7 +132,7 @@ def _resume_config(args, flat: dict):
     """The saved config of ``--resume RUN_DIR``; every explicitly given option must agree with it."""
     import json
 
-    from pemjax.config import _apply, config_from_dict
+    from pemjax.config import apply_overrides, config_from_dict
 
     run = Path(args.resume)
     if not (run / "config.json").is_file():
@@ -147,7 +147,7 @@ def _resume_config(args, flat: dict):
         if given is not None and given != getattr(saved, key):
             raise ConfigError(f"resume: {key}={given!r} differs from the run's {key}={getattr(saved, key)!r}; "
                               f"drop --{key} or start a new run")
-    wanted = _apply(saved, nest(flat)).to_dict()
+    wanted = apply_overrides(saved, nest(flat)).to_dict()
     have = saved.to_dict()
     for key in flat:
         a, b = have, wanted
