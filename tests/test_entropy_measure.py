@@ -151,3 +151,18 @@ def test_the_run_prints_the_effective_coefficient_and_bad_values_fail():
         load_config("spread", "happo", {"entropy_measure": "sum"})
     with pytest.raises(ConfigError, match="entropy_measure.*matd3 has none"):
         load_config("spread", "matd3", {"entropy_measure": "minibatch_sum"})
+
+
+def test_a_sweep_of_entropy_coef_traces_with_minibatch_sum():
+    """The swept coefficient is traced: the family built on it must not format it (the start-up
+    note is read from the first point's concrete family)."""
+    from pemjax.train import make_train
+    cfg = load_config("spread", "happo", {"entropy_measure": "minibatch_sum", "total_steps": 32, "num_envs": 2,
+                                          "rollout_len": 16, "hidden": [8], "eval_episodes": 2,
+                                          "sweep": {"entropy_coef": [0.01, 0.02]}})
+    train = make_train(cfg)
+    hp = train.engine.hparams()
+    keys = jax.random.split(jax.random.PRNGKey(0), cfg.num_runs)
+    out = jax.eval_shape(jax.vmap(train), keys, jnp.arange(cfg.num_runs), hp)
+    assert out["metrics"]["pem_term"].shape == (2, cfg.num_iterations)
+    assert "0.01 x 32 = 0.32" in train.engine.algo.notes[0]

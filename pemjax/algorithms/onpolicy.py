@@ -70,10 +70,15 @@ class OnPolicy:
             self.actor_update = ActorUpdate.from_config(cfg, self.actors, self.actor_tx)
         self.critic_update = CriticUpdate.from_config(cfg, self.critic, self.critic_tx)
         self.steps_per_iteration = cfg.batch_size
+
+    @property
+    def notes(self):
+        """Lines the runner prints at start (read from a family built with concrete values: in a
+        sweep the first point's; a family built on traced hyperparameters never formats them)."""
+        cfg = self.cfg
         note = entropy_note(cfg.entropy_measure, self.actor_update.entropy_scale, cfg.entropy_coef,
                             cfg.pem.mode != "off")
-        #: lines the runner prints at start
-        self.notes = (note,) if note else ()
+        return (note,) if note else ()
 
     def init(self, key) -> TrainState:
         cfg, env = self.cfg, self.env
