@@ -89,6 +89,27 @@ def make_configs(a: argparse.Namespace, config_for: Callable, fail: Callable[[st
         fail(str(e))
 
 
+def machine() -> Dict[str, Any]:
+    """Where and when a result was written: platform, CPU model and count, the jax version, the load
+    average (1/5/15 min) and the UTC time; every study result carries it."""
+    import platform
+
+    model = platform.processor() or platform.machine()
+    try:
+        model = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                     if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    try:
+        import jax
+        jax_version = jax.__version__
+    except ImportError:
+        jax_version = None
+    return {"platform": platform.platform(), "cpu_model": model, "cpu_count": os.cpu_count(), "jax": jax_version,
+            "load_average": [round(x, 2) for x in os.getloadavg()],
+            "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+
+
 def portable_path(path) -> str:
     """``path`` relative to the repository when it lies inside it (``runs/...``), else as given: a
     result file records where its runs are without naming the machine's directories."""
@@ -144,9 +165,12 @@ def train_row(cfg, runs_root: Path, progress: bool, curve_key: str, extra_curves
     resume = unfinished_run(cfg, runs_root)
     if resume is not None:
         print(f"   resuming the unfinished run {resume}", flush=True)
-    t0 = time.perf_counter()
+    t0, started, load_start = time.perf_counter(), time.gmtime(), [round(x, 2) for x in os.getloadavg()]
     res = run_training(cfg, out_root=runs_root, progress=progress, plot=True, resume=resume)
     wall = time.perf_counter() - t0
+    when = {"started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", started),
+            "finished_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "load_average_start": load_start, "load_average_end": [round(x, 2) for x in os.getloadavg()]}
     s, ev = res["summary"], res["output"]["eval"]
     curve = np.asarray(ev[curve_key])  # [seeds, evals]
     mean, ci = mean_ci95(curve[:, -1])
@@ -154,7 +178,7 @@ def train_row(cfg, runs_root: Path, progress: bool, curve_key: str, extra_curves
             "steps_per_seed": s["total_steps"],
             "final_mean": float(mean), "final_ci95": float(ci), "final_per_seed": [float(v) for v in curve[:, -1]],
             "wall_s": wall, "compile_s": s["compile_time_s"], "steps_per_second": s["steps_per_second"],
-            "resumed_from_iteration": s["resumed_from_iteration"], "run_dir": portable_path(res["run_dir"]),
+            "resumed_from_iteration": s["resumed_from_iteration"], "run_dir": portable_path(res["run_dir"]), **when,
             "curve_env_steps": [int(v) for v in np.asarray(ev["env_steps"])[0]],
             f"curve_{curve_key}": curve.tolist(),
             **{f"curve_{k}": np.asarray(ev[k]).tolist() for k in extra_curves}}

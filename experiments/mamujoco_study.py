@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import importlib.util
 import os
-import platform
 import sys
 from pathlib import Path
 from typing import Any, Dict, Sequence
@@ -103,11 +102,6 @@ def plot_curves(rows: Sequence[Dict[str, Any]], path: Path) -> None:
     _study.plot_panels(rows, "eval_return", decorate, path)
 
 
-def machine() -> Dict[str, Any]:
-    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-            "cpu_count": os.cpu_count()}
-
-
 def result_json(a, rows, complete: bool) -> Dict[str, Any]:
     return {"complete": complete, "args": {"steps": a.steps, "seeds": a.seeds, "envs": a.envs, "algos": a.algos},
             "xla_flags": os.environ.get("XLA_FLAGS", ""), "harl_reference": HARL_REFERENCE,
@@ -123,7 +117,7 @@ def main(argv=None) -> int:
 
     def run_cell(cfg):
         r = _study.train_row(cfg, runs_root, not a.no_progress, "eval_return")
-        r["machine"] = machine()
+        r["machine"] = _study.machine()
         return r
 
     def summary(r):

@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import sys
 from pathlib import Path
 from typing import Any, Dict, List, Sequence
@@ -173,7 +172,7 @@ def result_json(a, rows, complete: bool) -> Dict[str, Any]:
     return {"complete": complete, "mpe_version": a.mpe_version,
             "args": {"steps": a.steps, "seeds": a.seeds, "seed_offset": a.seed_offset, "envs": a.envs,
                      "algos": a.algos, "mpe_version": a.mpe_version, "entropy_measure": a.entropy_measure},
-            "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count()},
+            "machine": _study.machine(),
             "xla_flags": os.environ.get("XLA_FLAGS", ""), "paper": PAPER,
             "config_note": "continuous actions, HARL's MPE settings (pemjax/configs/mpe.toml); Std = std over "
                            "seeds of the Final (ddof 1)",

@@ -26,7 +26,6 @@ Writes ``smac_table2.json`` / ``.png`` into ``--out``.
 from __future__ import annotations
 
 import os
-import platform
 import sys
 from pathlib import Path
 from typing import Any, Dict, List, Sequence
@@ -146,7 +145,7 @@ def plot_curves(rows: Sequence[Dict[str, Any]], path: Path) -> None:
 def result_json(a, rows, complete: bool) -> Dict[str, Any]:
     return {"complete": complete,
             "args": {"steps": a.steps, "seeds": a.seeds, "envs": a.envs, "algos": a.algos},
-            "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count()},
+            "machine": _study.machine(),
             "xla_flags": os.environ.get("XLA_FLAGS", ""), "paper": PAPER,
             "config_note": "discrete actions with legal-action masks, HARL's SMACv2 settings (pemjax/configs/"
                            "smac.toml); return on the SMAC scale (team return / agents); Std = std over seeds of "

@@ -224,6 +224,9 @@ def test_mpe_table1_tiny_run_resume_and_pem_comparison(tmp_path, monkeypatch, ca
     assert t1.main(argv) == 0
     res = json.loads((tmp_path / "res" / "mpe_table1_v2.json").read_text())
     assert res["complete"] and res["mpe_version"] == "v2" and len(res["runs"]) == 2
+    m = res["machine"]    # where and when, in the result (not in prose)
+    assert m["cpu_count"] >= 1 and len(m["load_average"]) == 3 and m["written_utc"].endswith("Z")
+    assert all(r["started_utc"] <= r["finished_utc"] and len(r["load_average_end"]) == 3 for r in res["runs"])
     for row in res["runs"]:
         curve = np.asarray(row["curve_eval_return"])               # [seeds, evals]: 2 iterations, eval each
         s = row["stats"]
