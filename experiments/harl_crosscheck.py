@@ -72,7 +72,8 @@ def table(cells, harl) -> str:
 
 
 def parting(cells, paper) -> List[str]:
-    """For each 10M curve: the last budget whose CI band still contains the paper's Final (if any)."""
+    """For each 10M curve: its Final against the paper's, and the first budget at which its mean over
+    seeds (±250k steps) reaches the paper's Final, if it does."""
     out = []
     for c in cells:
         if not c["label"].startswith("10M"):

@@ -45,7 +45,7 @@ def _paper():
     return PAPER
 
 
-def _label(path: Path, res: Dict[str, Any]) -> str:
+def _label(res: Dict[str, Any]) -> str:
     args = res.get("args", {})
     steps = int(args.get("steps") or res["runs"][0]["steps_per_seed"])
     return f"{steps / 1e6:g}M steps, entropy {args.get('entropy_measure', 'mean')}"
@@ -90,8 +90,7 @@ def verdict(path: Path) -> Dict[str, Any]:
     except (OSError, ValueError, KeyError, TypeError) as e:
         fail(f"{path} is not an mpe_table1 result ({e}); give mpe_table1_<version>.json files")
     paper = _paper() if res.get("mpe_version") == "v2" else {}
-    out = {"source": str(Path(path).resolve().relative_to(_study.ROOT)) if Path(path).resolve().is_relative_to(
-        _study.ROOT) else Path(path).name, "label": _label(Path(path), res), "cells": [], "comparisons": []}
+    out = {"source": _study.portable_path(path), "label": _label(res), "cells": [], "comparisons": []}
     for (env, algo), r in cells.items():
         curve = np.asarray(r["curve_eval_return"], np.float64)
         out["cells"].append({"env": env, "algo": algo, "seeds": int(curve.shape[0]),

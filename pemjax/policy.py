@@ -65,13 +65,10 @@ def load_policy(run_dir: Union[str, Path], seed: int = 0, point: int = 0,
     family = engine.algo
 
     @jax.jit
-    def _act(obs, avail):
+    def act(obs, avail: Optional[jax.Array] = None) -> jax.Array:
         single = obs.ndim == 2
         batch = obs[None] if single else obs
         out = family.policy(params, batch, None if avail is None else (avail[None] if single else avail))
         return out[0] if single else out
-
-    def act(obs, avail: Optional[jax.Array] = None) -> jax.Array:
-        return _act(obs, avail)
 
     return act, engine.env.unwrapped
