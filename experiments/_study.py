@@ -20,6 +20,8 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "experiments" / "results"   # one directory per study: experiments/README.md, "Results layout"
+
 
 def label(algo: str) -> str:
     """The algorithm's table label (the registry's ``AlgoSpec.label``)."""
@@ -51,9 +53,16 @@ def check_seeds(seeds: int, fail: Callable[[str], None]) -> None:
         fail(f"--seeds {seeds} must be a positive integer")
 
 
+def budget_label(steps: int) -> str:
+    """A budget of env steps per seed as the results' directory names spell it: ``300k``, ``2m``, ``10m``."""
+    return f"{steps / 1e6:g}m" if steps >= 1_000_000 else f"{steps / 1e3:g}k"
+
+
 def add_common_arguments(p: argparse.ArgumentParser, name: str, default_steps: str, envs, default_envs,
-                         default_algos, default_seeds: int = 4) -> None:
-    """The flags every study has: --steps --seeds --envs --algos --out --runs --no-progress."""
+                         default_algos, default_seeds: int = 4, study: Optional[str] = None) -> None:
+    """The flags every study has: --steps --seeds --envs --algos --out --runs --no-progress. ``--out``
+    defaults to the study's directory ``experiments/results/<study>`` (``study`` defaults to ``name``;
+    ``{budget}`` in it becomes the ``--steps`` budget, e.g. ``table1_{budget}`` -> ``table1_2m``)."""
     from pemjax.config import ALGOS
 
     p.add_argument("--steps", default=default_steps, help=f"environment steps per seed (default {default_steps})")
@@ -61,11 +70,18 @@ def add_common_arguments(p: argparse.ArgumentParser, name: str, default_steps: s
                    help=f"seeds per (env, algo), trained at once (default {default_seeds})")
     p.add_argument("--envs", default=",".join(default_envs), help="comma-separated, from: " + ", ".join(envs))
     p.add_argument("--algos", default=",".join(default_algos), help="comma-separated, from: " + ", ".join(ALGOS))
-    p.add_argument("--out", default=str(ROOT / "experiments" / "results"),
-                   help=f"directory for {name}.json / .png (default experiments/results)")
+    study = study or name
+    p.add_argument("--out", default=None,
+                   help=f"directory for {name}.json / .png (default experiments/results/{study})")
+    p.set_defaults(out_study=study)
     p.add_argument("--runs", default=str(ROOT / "runs" / name),
                    help=f"root of the per-run output directories (default runs/{name})")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def default_out(a: argparse.Namespace) -> str:
+    """The study's results directory for ``a.steps``: ``experiments/results/<study>`` (``add_common_arguments``)."""
+    return str(RESULTS / a.out_study.format(budget=budget_label(a.steps)))
 
 
 def check_common_arguments(a: argparse.Namespace, fail: Callable[[str], None], envs, example: str) -> None:
@@ -75,6 +91,8 @@ def check_common_arguments(a: argparse.Namespace, fail: Callable[[str], None], e
 
     a.steps = parse_steps(a.steps, fail, example=example)
     check_seeds(a.seeds, fail)
+    if a.out is None:
+        a.out = default_out(a)
     a.envs = comma_list(a.envs, "--envs", tuple(envs), fail)
     a.algos = comma_list(a.algos, "--algos", ALGOS, fail)
 

@@ -16,11 +16,13 @@ than its matched-bonus control's (HAPPO with ``entropy_coef`` = the reading's ef
 the point's beta, when such a run is among the inputs). Compare with the filter responses of
 docs/PEM.md: only the gradient reading filters anything, and it amplifies fast components.
 
-    python experiments/entropy_noise.py [--ablation experiments/results/pem_ablation.json]
-        [--runs RUN_DIR ...] [--series entropy_noise_series.npz] [--skip 10] [--out experiments/results]
+    python experiments/entropy_noise.py [--ablation experiments/results/pem_ablation/pem_ablation.json]
+        [--runs RUN_DIR ... --out DIR] [--series entropy_noise_series.npz] [--skip 10] [--out DIR]
 
 Writes ``entropy_noise.json`` / ``.png`` and ``entropy_noise_series.npz`` (every run's config and
-entropy series: ``--series`` recomputes the study from it without the run directories).
+entropy series: ``--series`` recomputes the study from it without the run directories) into
+``--out``: by default the directory of the ``--ablation`` JSON (or of the ``--series`` file), i.e.
+the study's own; with ``--runs`` give the study directory they belong to.
 """
 from __future__ import annotations
 
@@ -213,13 +215,15 @@ def plot(groups, path: Path) -> None:
 
 def main(argv=None) -> int:
     p = OneLineParser(prog="entropy_noise", description=__doc__.splitlines()[0])
-    p.add_argument("--ablation", default=str(_study.ROOT / "experiments" / "results" / "pem_ablation.json"),
-                   help="pem_ablation.py's JSON, whose run directories are read (default experiments/results/...)")
+    p.add_argument("--ablation", default=str(_study.RESULTS / "pem_ablation" / "pem_ablation.json"),
+                   help="pem_ablation.py's JSON, whose run directories are read "
+                        "(default experiments/results/pem_ablation/pem_ablation.json)")
     p.add_argument("--runs", nargs="*", default=None, metavar="RUN_DIR", help="run directories to read instead")
     p.add_argument("--series", default=None, metavar="FILE",
                    help="an entropy_noise_series.npz this script wrote: recompute from it, no run directories needed")
     p.add_argument("--skip", type=int, default=10, help="first iterations left out (the warm-up; default 10)")
-    p.add_argument("--out", default=str(_study.ROOT / "experiments" / "results"), help="results directory")
+    p.add_argument("--out", default=None, help="results directory (default: the --ablation JSON's or the "
+                   "--series file's directory; with --runs required)")
     a = p.parse_args(argv)
     if a.skip < 0:
         fail(f"--skip {a.skip} must be >= 0")
@@ -239,7 +243,11 @@ def main(argv=None) -> int:
         missing = [d for d in run_dirs if not (d / "metrics.jsonl").is_file()]
         if missing:
             fail(f"{missing[0]} has no metrics.jsonl; pass pemjax run directories (or --series FILE)")
+        if a.runs and a.out is None:
+            fail("--runs: give --out DIR, the study directory these runs belong to (experiments/results/<study>)")
         read = [read_entropies(d) for d in run_dirs]
+    if a.out is None:
+        a.out = str(Path(a.series if a.series else a.ablation).parent)
     groups = analyse(run_dirs, a.skip, read)
     rows = summarise(groups)
     print(table(rows))

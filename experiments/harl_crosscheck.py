@@ -1,14 +1,14 @@
 """Our on-policy curves on spread v2 beside HARL's own code, measured on the same machine.
 
 Reads the committed Table 1 results (2M steps x 8 seeds; the 10M-step merges of both entropy
-regimes where they exist) and HARL's measured evaluations (``experiments/results/harl_crosscheck.json``:
+regimes where they exist) and HARL's measured evaluations (``experiments/results/harl_crosscheck/harl_crosscheck.json``:
 HARL's HAPPO, HATRPO and MAPPO, one seed per curve, its tuned configs, after its entropy fix).
 Draws our mean ± 95% CI bands with HARL's points on them and the paper's 10M-step Final, and
 prints the side-by-side table at 0.5M / 1M / 1.5M / 2M steps (HARL: the mean of its 3 evaluations
 around the checkpoint; ours: mean ± 95% t-CI over seeds [min, max] of the mean of the evaluations
 within ±100k steps of it), then, for the 10M curves, the budget where ours and the paper's Final part.
 
-    python experiments/harl_crosscheck.py [--out experiments/results/harl_crosscheck.png]
+    python experiments/harl_crosscheck.py [--out experiments/results/harl_crosscheck/harl_crosscheck.png]
 """
 from __future__ import annotations
 
@@ -24,14 +24,14 @@ import _study  # the sibling module: this script's directory is first on sys.pat
 from pemjax.cli.util import OneLineParser  # noqa: E402
 from pemjax.analysis.stats import mean_ci95  # noqa: E402
 
-RESULTS = _study.ROOT / "experiments" / "results"
+RESULTS = _study.RESULTS
 ALGOS = ("happo", "hatrpo", "mappo")
 CHECKPOINTS = (500_000, 1_000_000, 1_500_000, 2_000_000)
 
 
 def our_cells() -> List[Dict[str, Any]]:
     """``{label, algo, env_steps, curve}`` of every spread cell of ALGOS in the committed results."""
-    sources = [("2M, entropy mean", RESULTS / "mpe_table1_v2.json")]
+    sources = [("2M, entropy mean", RESULTS / "table1_2m" / "mpe_table1_v2.json")]
     for merged in sorted((RESULTS / "table1_10m").glob("*/merged/mpe_table1_v2.json")):
         sources.append((f"10M, entropy {merged.parents[1].name}", merged))
     cells = []
@@ -118,11 +118,11 @@ def plot(cells, harl, paper, path: Path) -> None:
 
 def main(argv=None) -> int:
     p = OneLineParser(prog="harl_crosscheck", description=__doc__.splitlines()[0])
-    p.add_argument("--out", default=str(RESULTS / "harl_crosscheck.png"), help="the figure to write")
+    p.add_argument("--out", default=str(RESULTS / "harl_crosscheck" / "harl_crosscheck.png"), help="the figure to write")
     a = p.parse_args(argv)
     from mpe_table1 import PAPER
 
-    harl = json.loads((RESULTS / "harl_crosscheck.json").read_text())["curves"]
+    harl = json.loads((RESULTS / "harl_crosscheck" / "harl_crosscheck.json").read_text())["curves"]
     cells = our_cells()
     print(table(cells, harl))
     for line in parting(cells, PAPER):

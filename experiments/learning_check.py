@@ -10,7 +10,7 @@ reference >= -12; with ``--mpe-version v2`` (PettingZoo 1.22's tasks, what the p
 algorithm's final return in the paper's Table 1.
 
     python experiments/learning_check.py [--steps 10e6] [--seeds 4] [--envs spread,reference]
-        [--algos happo,pem_happo] [--mpe-version v3|v2] [--out experiments/results] [--runs runs/learning_check]
+        [--algos happo,pem_happo] [--mpe-version v3|v2] [--out experiments/results/learning_check] [--runs runs/learning_check]
 
 The full default (10M steps x 4 seeds x 4 runs) takes hours on a 2-core CPU; see experiments/README.md.
 """

@@ -9,7 +9,7 @@ one compiled call per task. Printed per task and policy: the team return (the su
 their rewards: what the trainer's ``eval_return`` reports) and the episode return (team return /
 number of agents = brax's own reward summed over the episode, since every agent gets brax's
 reward: the quantity HARL and MaMuJoCo papers report), each mean ± 95% CI over episodes, and
-the mean episode length. Writes ``experiments/results/mamujoco_baselines.json``. Needs the
+the mean episode length. Writes ``experiments/results/mamujoco_baselines/mamujoco_baselines.json``. Needs the
 ``[brax]`` extra (``make setup-brax``).
 """
 from __future__ import annotations
@@ -58,8 +58,8 @@ def parse_args(argv: Optional[List[str]] = None):
                    help=f"comma-separated, from: {', '.join(TASKS)} (default {','.join(DEFAULT_ENVS)})")
     p.add_argument("--episodes", type=int, default=16, help="episodes per policy (default 16)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"),
-                   help="directory for mamujoco_baselines.json (default experiments/results)")
+    p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "mamujoco_baselines"),
+                   help="directory for mamujoco_baselines.json (default experiments/results/mamujoco_baselines)")
     a = p.parse_args(argv)
     tasks = [t.strip() for t in a.envs.split(",") if t.strip()]
     bad = [t for t in tasks if t not in TASKS]

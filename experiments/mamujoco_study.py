@@ -17,7 +17,7 @@ a CPU hour gets, not where the algorithms end up; experiments/mamujoco_baselines
 returns of zero and random actions to read them against.
 
     python experiments/mamujoco_study.py [--steps 1e5] [--seeds 4] [--envs halfcheetah_6x1,ant_4x2]
-        [--algos happo,pem_happo,mappo] [--out experiments/results] [--runs runs/mamujoco_study]
+        [--algos happo,pem_happo,mappo] [--out experiments/results/mamujoco_study] [--runs runs/mamujoco_study]
         [--no-progress] [--resume]
 
 Needs the ``[brax]`` extra (``make setup-brax``). The default budget, 1e5 env steps per seed

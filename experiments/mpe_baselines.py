@@ -2,7 +2,7 @@
 
     python experiments/mpe_baselines.py [--envs spread,reference] [--versions v2,v3]
         [--actions continuous,discrete] [--episodes 500] [--seed 0] [--optimum-iters 3000]
-        [--out results.json]
+        [--out experiments/results/mpe_baselines/mpe_baselines.json]
 
 For every (env, version, action space) it plays ``--episodes`` fresh episodes of uniformly random
 actions and of the scripted policy (``envs.mpe.scripted``: spread's greedy landmark assignment,

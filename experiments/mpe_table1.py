@@ -20,7 +20,7 @@ bands, one panel per env (the paper's Fig. 1).
         [--algos mappo,happo,pem_happo,haa2c,pem_haa2c,hatrpo,matd3,hatd3,pem_hatrpo,pem_mappo,masac
                  (the default: the paper's rows, then the registry's other continuous-action algorithms)]
         [--mpe-version v2|v3] [--entropy-measure mean|minibatch_sum] [--resume] [--seed-offset 0]
-        [--out experiments/results] [--runs runs/mpe_table1] [--no-progress]
+        [--out experiments/results/table1_<budget>, e.g. table1_2m] [--runs runs/mpe_table1] [--no-progress]
     python experiments/mpe_table1.py --merge A/mpe_table1_v2.json B/mpe_table1_v2.json --out DIR
 
 Writes ``mpe_table1_<version>.json`` / ``.png`` into ``--out``. A long study can be run in parts:
@@ -77,7 +77,8 @@ fail = failer("mpe_table1")
 
 def parse_args(argv=None):
     p = OneLineParser(prog="mpe_table1", description=__doc__.splitlines()[0])
-    _study.add_common_arguments(p, "mpe_table1", DEFAULT_STEPS, ENVS, ENVS, DEFAULT_ALGOS, default_seeds=8)
+    _study.add_common_arguments(p, "mpe_table1", DEFAULT_STEPS, ENVS, ENVS, DEFAULT_ALGOS, default_seeds=8,
+                                study="table1_{budget}")
     p.add_argument("--mpe-version", choices=("v2", "v3"), default="v2",
                    help="v2 (PettingZoo 1.22, the paper's tasks, default) or v3 (mpe2, this project's default env)")
     p.add_argument("--entropy-measure", choices=("mean", "minibatch_sum"), default="mean",
@@ -93,6 +94,7 @@ def parse_args(argv=None):
                    help="train nothing: join the cells of these mpe_table1 results (same --mpe-version and steps, "
                         "disjoint seeds per cell) into --out's mpe_table1_<version>.json / .png")
     a = p.parse_args(argv)
+    out_given = a.out is not None
     _study.check_common_arguments(a, fail, ENVS, example="2e6")
     if a.seed_offset < 0:
         fail(f"--seed-offset {a.seed_offset} must be an integer >= 0 (the index of the first seed)")
@@ -100,6 +102,8 @@ def parse_args(argv=None):
         fail("--merge trains nothing, so --resume has no meaning with it; drop one")
     if a.merge:
         merge_sources(a)
+        if not out_given:
+            a.out = _study.default_out(a)   # the merged results' budget
     else:
         _study.make_configs(a, lambda e, al, st, se: config_for(e, al, st, se, a.mpe_version, a.seed_offset,
                                                                 entropy_measure=a.entropy_measure), fail)

@@ -17,7 +17,7 @@ return vs beta per mode, each mode's matched controls beside it, plain HAPPO as 
 
     python experiments/pem_ablation.py [--steps 1e6] [--seeds 8] [--betas 0,0.5,0.9,0.99]
         [--mpe-version v2|v3] [--modes off,paper,pnm,gradient] [--resume]
-        [--out experiments/results] [--runs runs/pem_ablation] [--no-progress]
+        [--out experiments/results/pem_ablation] [--runs runs/pem_ablation] [--no-progress]
 
 Writes ``pem_ablation.json`` / ``.png``; the run directories keep every iteration's per-agent
 entropies, which ``experiments/entropy_noise.py`` reads.
@@ -98,7 +98,8 @@ def parse_args(argv=None):
     p.add_argument("--modes", default=",".join(MODES), help=f"comma-separated, from: {', '.join(MODES)}")
     p.add_argument("--mpe-version", choices=("v2", "v3"), default="v2", help="MPE version of spread (default v2)")
     p.add_argument("--resume", action="store_true", help="keep the modes already in pem_ablation.json (same budget)")
-    p.add_argument("--out", default=str(_study.ROOT / "experiments" / "results"), help="results directory")
+    p.add_argument("--out", default=str(_study.RESULTS / "pem_ablation"),
+                   help="results directory (default experiments/results/pem_ablation)")
     p.add_argument("--runs", default=str(_study.ROOT / "runs" / "pem_ablation"), help="run-directory root")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     a = p.parse_args(argv)

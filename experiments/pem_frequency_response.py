@@ -183,7 +183,7 @@ def main(argv: Optional[Sequence[str]] = None) -> Dict:
     p.add_argument("--coef", type=float, default=1.0)
     p.add_argument("--steps", type=int, default=4000)
     p.add_argument("--freqs", type=int, default=21, help="number of frequencies from 0 to Nyquist")
-    p.add_argument("--out", default="experiments/results/pem_frequency_response.png")
+    p.add_argument("--out", default="experiments/results/pem_frequency_response/pem_frequency_response.png")
     p.add_argument("--no-extra-betas", action="store_true", help="plot only --beta in the third panel")
     a = p.parse_args(argv)
     r = measure(beta=a.beta, beta0=a.beta0, c_entropy=a.c_entropy, coef=a.coef,

@@ -14,7 +14,7 @@ curve (``pemjax.analysis.stats``: dispersion = IQR of the differences between ev
 risk = CVaR of the drops, long-term risk = CVaR of the drawdown; larger = less reliable), mean ±
 95% CI over seeds, and PEM minus base with a bootstrap 95% CI.
 
-    python experiments/pem_verdict.py [RESULT.json ...] [--out experiments/results/pem_verdict.json]
+    python experiments/pem_verdict.py [RESULT.json ...] [--out experiments/results/pem_verdict/pem_verdict.json]
 
 Default inputs: the committed Table 1 results (2M steps x 8 seeds, and the 10M-step merges where
 they exist). Prints the tables; writes one JSON.
@@ -35,8 +35,8 @@ from pemjax.cli.util import OneLineParser, failer  # noqa: E402
 from pemjax.analysis.stats import (RELIABILITY, bootstrap_ci, detectable_difference, mean_ci95, mean_difference,  # noqa: E402
                           probability_of_improvement_ci, seeds_for_half_width, welch_diff_ci)
 
-RESULTS = _study.ROOT / "experiments" / "results"
-DEFAULT_INPUTS = [RESULTS / "mpe_table1_v2.json", *sorted((RESULTS / "table1_10m").glob("*/merged/mpe_table1_v2.json"))]
+RESULTS = _study.RESULTS
+DEFAULT_INPUTS = [RESULTS / "table1_2m" / "mpe_table1_v2.json", *sorted((RESULTS / "table1_10m").glob("*/merged/mpe_table1_v2.json"))]
 fail = failer("pem_verdict")
 
 
@@ -143,7 +143,7 @@ def tables(v: Dict[str, Any]) -> str:
 def parse_args(argv=None):
     p = OneLineParser(prog="pem_verdict", description=__doc__.splitlines()[0])
     p.add_argument("results", nargs="*", help="mpe_table1 result JSONs (default: the committed Table 1 results)")
-    p.add_argument("--out", default=str(RESULTS / "pem_verdict.json"), help="the JSON to write")
+    p.add_argument("--out", default=str(RESULTS / "pem_verdict" / "pem_verdict.json"), help="the JSON to write")
     a = p.parse_args(argv)
     a.paths = [Path(x) for x in a.results] or [q for q in DEFAULT_INPUTS if q.exists()]
     if not a.paths:

@@ -23,7 +23,7 @@ Goals (issue 16): sar >= 0.8 and sar_discrete >= 0.6 final deterministic-evaluat
 return, mean over >= 4 seeds, for PEM+MAPPO or PEM+HAPPO, within 20M steps per seed.
 
     python experiments/sar_fig3.py [--steps 3e6] [--seeds 4] [--envs sar,sar_discrete]
-        [--algos default] [--variants default,no-shaping,fixed-order] [--resume] [--out experiments/results]
+        [--algos default] [--variants default,no-shaping,fixed-order] [--resume] [--out experiments/results/sar_fig3]
         [--runs runs/sar_fig3] [--baseline-episodes 256] [--no-progress]
 """
 from __future__ import annotations
@@ -81,8 +81,8 @@ def parse_args(argv=None):
                    help="comma-separated, from: " + ", ".join(VARIANTS) + " (default: default,no-shaping,fixed-order)")
     p.add_argument("--resume", action="store_true", help="keep the finished cells of an earlier sar_fig3.json "
                    "made with the same --seeds (whatever their --steps: each row records its budget)")
-    p.add_argument("--out", default=str(_study.ROOT / "experiments" / "results"),
-                   help="directory for sar_fig3.json / .png (default experiments/results)")
+    p.add_argument("--out", default=str(_study.RESULTS / "sar_fig3"),
+                   help="directory for sar_fig3.json / .png (default experiments/results/sar_fig3)")
     p.add_argument("--runs", default=str(_study.ROOT / "runs" / "sar_fig3"),
                    help="root of the per-run output directories (default runs/sar_fig3)")
     p.add_argument("--baseline-episodes", type=int, default=256, help="episodes per baseline policy (default 256)")

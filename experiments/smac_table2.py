@@ -19,7 +19,7 @@ figure: return and win-rate curves, mean ± 95% CI bands (the paper's Fig. 2).
 
     python experiments/smac_table2.py [--steps 1e6] [--seeds 4] [--envs protoss_5v5,terran_5v5]
         [--algos mappo,happo,pem_happo,haa2c,pem_haa2c] [--resume]
-        [--out experiments/results] [--runs runs/smac_table2] [--no-progress]
+        [--out experiments/results/smac_table2_<budget>, e.g. smac_table2_1m] [--runs runs/smac_table2] [--no-progress]
 
 Writes ``smac_table2.json`` / ``.png`` into ``--out``.
 """
@@ -57,7 +57,8 @@ fail = failer("smac_table2")
 
 def parse_args(argv=None):
     p = OneLineParser(prog="smac_table2", description=__doc__.splitlines()[0])
-    _study.add_common_arguments(p, "smac_table2", DEFAULT_STEPS, ENVS, ENVS, TABLE2_ALGOS, default_seeds=4)
+    _study.add_common_arguments(p, "smac_table2", DEFAULT_STEPS, ENVS, ENVS, TABLE2_ALGOS, default_seeds=4,
+                                study="smac_table2_{budget}")
     p.add_argument("--resume", action="store_true",
                    help="keep the cells already in --out's smac_table2.json (same --steps and --seeds) and run "
                         "only the others")

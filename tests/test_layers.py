@@ -101,3 +101,59 @@ def test_make_portable_rewrites_only_absolute_paths():
         "runs": [{"run_dir": "runs/x/20261221_spread_happo", "wall_s": 3.0},
                  {"run_dir": "20261221_spread_mappo", "note": "a / b"}], "flags": "/x"}
     assert study.portable_path(ROOT / "runs" / "y") == "runs/y"
+
+
+def _tracked():
+    import subprocess
+
+    return subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+
+
+def test_results_hold_one_directory_per_study_with_undated_names():
+    """``experiments/results/`` is one directory per study (experiments/README.md, "Results layout"):
+    no file at its top level, and no name under it carries a date or a time (those are in the
+    result files' ``machine``)."""
+    import re
+
+    rel = [f.split("/")[2:] for f in _tracked() if f.startswith("experiments/results/")]
+    assert len({r[0] for r in rel}) > 10
+    loose = ["/".join(r) for r in rel if len(r) < 2]
+    assert not loose, f"files at the top of experiments/results/ (give each study a directory): {loose}"
+    dated = sorted({"/".join(r) for r in rel if any(re.search(r"20\d{6}|\d{4}-\d{2}-\d{2}", p) for p in r)})
+    assert not dated, f"dated names under experiments/results/ (keep the date in the file's machine): {dated}"
+
+
+def results_paths_missing(text: str, tracked, relative_to_experiments: bool = False):
+    """The ``experiments/results/...`` paths ``text`` names that no tracked file backs. ``{a,b}``
+    is expanded; ``<placeholder>``, ``seedK`` and ``.*`` match anything; with
+    ``relative_to_experiments`` a bare ``results/...`` counts too (experiments/README.md's own)."""
+    import fnmatch
+    import itertools
+    import re
+
+    prefix = r"(?:experiments/|(?<![\w/.-]))results/" if relative_to_experiments else r"experiments/results/"
+    missing = []
+    for m in re.finditer(prefix + r"[^\s`'\"()\[\]|]*", text):
+        path = m.group(0).rstrip(".,;:")
+        if relative_to_experiments and not path.startswith("experiments/"):
+            path = "experiments/" + path
+        parts = re.split(r"\{([^{}]*)\}", path)
+        for combo in itertools.product(*[p.split(",") if i % 2 else [p] for i, p in enumerate(parts)]):
+            pat = re.sub(r"<[^>]*>|(?<=seed)K\b|(?<=seeds)K-L\b", "*", "".join(combo)).rstrip("/")
+            if not any(fnmatch.fnmatchcase(t, pat) or fnmatch.fnmatchcase(t, pat + "/*") for t in tracked):
+                missing.append(m.group(0))
+    return missing
+
+
+def test_every_results_path_the_docs_name_is_a_committed_file():
+    tracked = _tracked()
+    docs = [f for f in tracked if f.startswith("docs/") and f.endswith(".md")] + ["README.md", "experiments/README.md"]
+    missing = [f"{doc}: {p}" for doc in docs
+               for p in results_paths_missing((ROOT / doc).read_text(), tracked, doc == "experiments/README.md")]
+    assert not missing, f"results the docs name that are not committed: {missing}"
+    # the check itself finds what it should, and only that
+    fake = ["experiments/results/s/a.json", "experiments/results/s/a.png", "experiments/results/p/x/hatd3_seed2/t.json"]
+    text = ("`experiments/results/s/a.{json,png}`, `experiments/results/s/`, `experiments/results/p/<e>/hatd3_seedK/`,"
+            " `experiments/results/s/b.json`, `experiments/results/s/a.{json,csv}`.")
+    assert results_paths_missing(text, fake) == ["experiments/results/s/b.json", "experiments/results/s/a.{json,csv}"]
+    assert results_paths_missing("see `results/s/a.json` and `results/q.json`", fake, True) == ["results/q.json"]
