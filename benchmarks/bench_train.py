@@ -196,8 +196,9 @@ def measure_throughput(config_name: str, algo: str, seeds: int, iters: int, min_
     if algo in OFFPOLICY_ALGOS:   # gradient updates (critic step + its share of delayed actor steps), all seeds
         if not np.all(np.asarray(out["metrics"]["updating"]) == 1):
             raise RuntimeError(f"{config_name}/{algo}: an iteration skipped its updates during the benchmark")
-        updates_per_call = cfg.num_iterations * cfg.update_per_train * cfg.train_interval * seeds
-        res.update({"updates_per_s": updates_per_call * len(times) / total, "replay_batch": cfg.replay_batch_size})
+        updates_per_call = cfg.num_iterations * cfg.offpolicy.update_per_train * cfg.offpolicy.train_interval * seeds
+        res.update({"updates_per_s": updates_per_call * len(times) / total,
+                    "replay_batch": cfg.offpolicy.replay_batch_size})
     return res
 
 

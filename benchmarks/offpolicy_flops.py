@@ -37,15 +37,16 @@ def matd3_flops(overrides: Optional[dict] = None) -> Dict[str, float]:
     alg = OffPolicy(cfg, env)
     learner = alg.learner
     ls = learner.init(jax.random.PRNGKey(0))
-    batch = jax.tree_util.tree_map(lambda x: jnp.zeros((cfg.replay_batch_size,) + x.shape, x.dtype),
+    batch = jax.tree_util.tree_map(lambda x: jnp.zeros((cfg.offpolicy.replay_batch_size,) + x.shape, x.dtype),
                                    alg.transition_like())
     key = jax.random.PRNGKey(1)
     critic = _flops(learner._critic_step, ls, batch, key)
     actor = _flops(learner._actor_step, ls, batch, key)
-    return {"critic_update": critic, "actor_update": actor, "groups": alg.groups, "policy_freq": cfg.policy_freq,
+    return {"critic_update": critic, "actor_update": actor, "groups": alg.groups,
+            "policy_freq": cfg.offpolicy.policy_freq,
             "steps_per_iteration": alg.steps_per_iteration,
-            "per_iteration": alg.groups * (cfg.policy_freq * critic + actor),
-            "batch": cfg.replay_batch_size, "hidden": tuple(cfg.hidden), "num_agents": env.num_agents,
+            "per_iteration": alg.groups * (cfg.offpolicy.policy_freq * critic + actor),
+            "batch": cfg.offpolicy.replay_batch_size, "hidden": tuple(cfg.hidden), "num_agents": env.num_agents,
             "obs_dim": max(env.obs_dims), "action_dim": env.action_dim, "global_state_dim": env.global_state_dim}
 
 

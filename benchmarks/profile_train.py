@@ -21,7 +21,6 @@ XLA's flags are the caller's: the study scripts set ``--xla_cpu_multi_thread_eig
 """
 from __future__ import annotations
 
-import dataclasses
 import os
 import sys
 import time
@@ -79,13 +78,14 @@ def main(argv=None) -> int:
         fail(str(e))
     if family_of(base.algo) != "onpolicy":
         fail(f"--algo {a.algo}: the epoch split applies to the on-policy algorithms only")
-    print(f"profile_train: {a.env} / {a.algo}, {a.seeds} seeds x {base.num_envs} envs x {base.rollout_len}-step "
+    print(f"profile_train: {a.env} / {a.algo}, {a.seeds} seeds x {base.num_envs} envs x "
+          f"{base.onpolicy.rollout_len}-step "
           f"rollouts, eval every {base.eval_every} iterations ({base.eval_episodes} episodes), load average "
           f"{os.getloadavg()[0]:.2f}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}", flush=True)
 
     # 1. the env alone, as many parallel envs as an iteration steps
     env = make_env(base)
-    n, t = a.seeds * base.num_envs, base.rollout_len
+    n, t = a.seeds * base.num_envs, base.onpolicy.rollout_len
 
     @jax.jit
     def env_only(key):
@@ -105,7 +105,7 @@ def main(argv=None) -> int:
     # 2. whole iterations at each epoch count
     per_step = {}
     for e in a.epochs:
-        cfg = dataclasses.replace(base, ppo_epoch=e, critic_epoch=e, total_steps=a.iterations * base.batch_size)
+        cfg = base.replace(ppo_epoch=e, critic_epoch=e, total_steps=a.iterations * base.batch_size)
         eng = Engine(cfg)
         chunks = CompiledChunks(eng)
         state = chunks.init(jax.random.split(jax.random.PRNGKey(0), a.seeds))
@@ -122,7 +122,7 @@ def main(argv=None) -> int:
     mean_e, mean_t = sum(es) / len(es), sum(per_step.values()) / len(es)
     slope = sum((e - mean_e) * (per_step[e] - mean_t) for e in es) / sum((e - mean_e) ** 2 for e in es)
     fixed = mean_t - slope * mean_e
-    cfg_e = base.ppo_epoch
+    cfg_e = base.onpolicy.ppo_epoch
     total = fixed + slope * cfg_e
     print(f"  split at the config's {cfg_e} epochs ({total:.2f} us per env step): actor + critic updates "
           f"{slope * cfg_e:.2f} us ({100 * slope * cfg_e / total:.0f}%; {slope:.2f} us per epoch), the rest "

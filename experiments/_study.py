@@ -157,13 +157,15 @@ def unfinished_run(cfg, runs_root: Path) -> Optional[Path]:
     None when there is none. A study cut short in the middle of a cell continues that run."""
     from pemjax.host import checkpoint as ckpt
 
+    from pemjax.config import config_from_dict
+
     want = json.loads(cfg.to_json())
     found = []
     for run in Path(runs_root).glob("*/config.json"):
         d = run.parent
-        try:
-            same = json.loads(run.read_text()) == want
-        except ValueError:
+        try:   # a config.json of either spelling (flat family keys, or in their sections)
+            same = json.loads(config_from_dict(json.loads(run.read_text())).to_json()) == want
+        except ValueError:   # unreadable JSON or a config that no longer validates (ConfigError)
             continue
         if same and not (d / "summary.json").exists() and ckpt.latest(d / "checkpoints"):
             found.append(d)

@@ -107,9 +107,9 @@ def increments_stats(h: np.ndarray, skip: int) -> Dict[str, Any]:
 
 
 def label_of(cfg: Dict[str, Any], point: Dict[str, float]) -> Tuple[str, Optional[float], str]:
-    """(mode, beta, display label) of a run's point."""
+    """(mode, beta, display label) of a run's point (``cfg``: its config.json, flat or sectioned)."""
     pem = {**cfg["pem"], **{k.removeprefix("pem."): v for k, v in point.items() if k.startswith("pem.")}}
-    coef = point.get("entropy_coef", cfg["entropy_coef"])
+    coef = point.get("entropy_coef", config_from_dict(cfg).onpolicy.entropy_coef)
     if pem["mode"] == "off":
         return "off", None, f"HAPPO (entropy_coef {coef:g})"
     mode = "gradient" if pem["mode"] == "gradient" else pem["roles"]
@@ -126,7 +126,7 @@ def analyse(run_dirs: List[Path], skip: int, read: List[Tuple[Dict[str, Any], Di
             mode, beta, label = label_of(cfg, point)
             groups.append({"run_dir": str(run_dir), "env": cfg["env"], "algo": cfg["algo"], "mode": mode, "beta": beta,
                            "label": f"{cfg['env']}: {label}",
-                           "entropy_coef": point.get("entropy_coef", cfg["entropy_coef"]),
+                           "entropy_coef": point.get("entropy_coef", config_from_dict(cfg).onpolicy.entropy_coef),
                            "var": [st["var"] for st in stats], "fast_share": [st["fast_share"] for st in stats],
                            "fast_var": [st["fast_var"] for st in stats],
                            "freq": stats[0]["freq"].tolist(),

@@ -53,7 +53,191 @@ class PEMConfig:
 
 
 @dataclass(frozen=True)
+class OnPolicyConfig:
+    """The on-policy family (HAPPO, HAA2C, HATRPO, MAPPO and their PEM variants): the rollout, the
+    actor and critic updates' passes and minibatches, the objective's clip and entropy term, GAE,
+    HARL's Gaussian policy and its critic loss."""
+
+    #: steps per environment in one iteration's rollout (batch = num_envs x rollout_len)
+    rollout_len: int = 200
+    #: passes over the batch per actor update
+    ppo_epoch: int = 5
+    #: actor minibatches per pass (must divide the batch)
+    num_minibatch: int = 1
+    #: passes over the batch per critic update
+    critic_epoch: int = 5
+    #: critic minibatches per pass (must divide the batch)
+    critic_num_minibatch: int = 1
+    #: PPO's ratio clip epsilon, in (0, 1) (HATRPO and HAA2C ignore it; the critic's value clip uses it)
+    clip: float = 0.2
+    #: the entropy bonus c_entropy (PEM's warm start too)
+    entropy_coef: float = 0.01
+    #: how the entropy in the actor objective (the bonus, and PEM's input) is
+    #: measured over a minibatch: "mean" over its samples, or "minibatch_sum", HARL's continuous-
+    #: action term before its 2024-10 fix: the sum over the minibatch's samples (per agent; MAPPO's
+    #: shared actor: over agents x samples), so the bonus is entropy_coef x the minibatch size
+    #: (printed at start). Discrete actions keep the mean, as HARL's term did; logged entropies are
+    #: per-sample means either way
+    entropy_measure: str = "mean"
+    #: GAE's lambda, in [0, 1]
+    gae_lambda: float = 0.95
+    #: Adam's epsilon
+    adam_eps: float = 1e-5
+    #: HARL's Gaussian std parametrisation: std = sigmoid(log_std / std_x) * std_y, log_std init std_x
+    std_x_coef: float = 1.0
+    #: HARL's Gaussian std scale: std = sigmoid(log_std / std_x_coef) * std_y_coef
+    std_y_coef: float = 0.5
+    #: the critic: the Huber loss's delta (on normalised targets)
+    huber_delta: float = 10.0
+    #: the critic: Huber loss (else the squared error)
+    use_huber: bool = True
+    #: the critic: HARL's clipped value loss (max of clipped and unclipped)
+    value_clip: bool = True
+    #: the critic: normalise the value targets (HARL's ValueNorm)
+    value_norm: bool = True
+    #: the critic: the value loss's weight
+    value_loss_coef: float = 1.0
+
+
+@dataclass(frozen=True)
+class TrustRegionConfig:
+    """HATRPO's trust region (HARL's definition and defaults; the MPE files set kl_threshold 0.005):
+    the mean KL(old || new) a step may reach, the backtracking line search (ls_step fractions
+    backtrack_coeff**k; accept when the improvement exceeds accept_ratio x the expected one), and
+    the conjugate gradient on the damped Fisher-vector product."""
+
+    #: HATRPO: the mean KL(old || new) a step may reach
+    kl_threshold: float = 0.01
+    #: HATRPO: line-search fractions tried (backtrack_coeff ** k, k < ls_step)
+    ls_step: int = 10
+    #: HATRPO: the line search's step shrink factor, in (0, 1)
+    backtrack_coeff: float = 0.8
+    #: HATRPO: accept a step whose improvement exceeds this x the expected one
+    accept_ratio: float = 0.5
+    #: HATRPO: conjugate-gradient iterations
+    cg_iters: int = 10
+    #: HATRPO: damping added to the Fisher-vector product
+    cg_damping: float = 0.1
+    #: HATRPO: conjugate gradient stops below this residual
+    cg_residual_tol: float = 1e-10
+
+
+@dataclass(frozen=True)
+class OffPolicyConfig:
+    """The off-policy family (MATD3, HATD3, MASAC, DDQN, QMIX; HARL's off-policy defaults): a replay
+    buffer of buffer_size transitions per run, batches of replay_batch_size, warmup_steps env steps
+    of random actions first; an iteration = train_interval vectorised env steps, then
+    update_per_train x train_interval updates in groups of policy_freq (TD3's delayed actor);
+    targets move by polyak."""
+
+    #: the replay buffer's capacity in transitions, per run
+    buffer_size: int = 1_000_000
+    #: transitions per gradient update
+    replay_batch_size: int = 1000
+    #: env steps of uniformly random actions before learning
+    warmup_steps: int = 10_000
+    #: vectorised env steps per iteration
+    train_interval: int = 50
+    #: updates per env step of an iteration (update_per_train x train_interval per iteration)
+    update_per_train: int = 1
+    #: the updates of an iteration come in groups of policy_freq: TD3's actor (and
+    #: target) update every policy_freq critic updates; MASAC, DDQN and QMIX set 1
+    policy_freq: int = 2
+    #: target networks move by this fraction each update, in [0, 1]
+    polyak: float = 0.005
+    #: the team reward is multiplied by this before it goes into the replay buffer, so
+    #: the learners' values and targets are on this scale (returns are reported unscaled); 1 = as is
+    reward_scale: float = 1.0
+    #: a transition that ends an episode by truncation (the time limit) bootstraps from
+    #: the state it reached (true, HARL's and PyMARL's choice); false stores it as terminal, so the
+    #: targets see a finite-horizon return
+    bootstrap_truncated: bool = True
+
+
+@dataclass(frozen=True)
+class TD3Config:
+    """MATD3 / HATD3: exploration noise, target-policy smoothing noise and its clip (all x half the
+    action range); HATD3's agent order fixed or random."""
+
+    #: TD3: the exploration noise's standard deviation (x half the action range)
+    expl_noise: float = 0.1
+    #: TD3: target-policy smoothing noise (x half the action range)
+    policy_noise: float = 0.2
+    #: TD3: the smoothing noise's clip (x half the action range)
+    noise_clip: float = 0.5
+    #: HATD3: update the agents in a fixed order instead of a fresh random one
+    fixed_order: bool = False
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """MASAC: the temperature, its learning rate, and whether it is tuned automatically (target
+    entropy -|A_i|)."""
+
+    #: MASAC: the initial temperature
+    alpha: float = 1.0
+    #: MASAC: the temperature's learning rate
+    alpha_lr: float = 3e-4
+    #: MASAC: tune the temperature automatically (target entropy -|A_i|)
+    auto_alpha: bool = True
+
+
+@dataclass(frozen=True)
+class QLearningConfig:
+    """DDQN / QMIX: epsilon-greedy exploration, shared or per-agent Q networks, QMIX's mixer, the TD
+    loss, the optimiser and the targets."""
+
+    #: DDQN / QMIX: the initial epsilon of epsilon-greedy exploration (falls linearly to
+    #: epsilon_finish over epsilon_anneal_steps env steps)
+    epsilon_start: float = 1.0
+    #: DDQN / QMIX: the final epsilon of epsilon-greedy exploration
+    epsilon_finish: float = 0.05
+    #: DDQN / QMIX: env steps over which epsilon falls linearly
+    epsilon_anneal_steps: int = 100_000
+    #: DDQN / QMIX: one Q network for all agents (one-hot id appended) instead of one each
+    share_q_params: bool = True
+    #: QMIX: the mixer, "qmix" (the monotonic hypernetwork mixer) or "vdn" (Q_tot = sum_i Q_i, no
+    #: parameters: VDN, Sunehag et al., 2018)
+    mixer: str = "qmix"
+    #: QMIX: the mixer's embedding width
+    mixer_embed: int = 32
+    #: QMIX: the hypernetworks' hidden width
+    hypernet_hidden: int = 64
+    #: QMIX: scale of the initial kernels of the hypernetworks' weight outputs (1 = flax's default)
+    mixer_init_scale: float = 1.0
+    #: DDQN / QMIX: Huber TD loss, quadratic within this TD error and linear beyond (0 = the squared
+    #: TD error, the default)
+    td_huber_delta: float = 0.0
+    #: DDQN / QMIX: the Q networks' (and mixer's) Adam epsilon (1e-8, optax's and PyTorch's default)
+    q_adam_eps: float = 1e-8
+    #: DDQN / QMIX: AdamW's decoupled weight decay (0 = plain Adam)
+    q_weight_decay: float = 0.0
+    #: DDQN / QMIX: copy the online networks into the targets every this many updates (a hard
+    #: update, PyMARL's and JaxMARL's choice); 0 (the default) moves them by polyak every update
+    target_update_every: int = 0
+    #: DDQN / QMIX: with beta > 0 each agent's next-state value in the target is the softmax
+    #: expectation ``sum_a softmax(beta Q_i(o'_i, .))_a Q'_i(o'_i, a)`` over its legal actions (online
+    #: values weigh, target values are weighed) instead of the target value of the online argmax;
+    #: a smaller beta leans less on the maximum (large beta: the double-Q target); 0 (the default)
+    #: is the double-Q target
+    target_softmax_beta: float = 0.0
+
+
+#: the family sections of a ``Config``: section name -> its dataclass. Each section's keys are
+#: also accepted flat (``clip`` for ``onpolicy.clip``), as every config file, ``--set`` and
+#: ``config.json`` written before the sections existed spell them; ``pem`` keys stay dotted.
+SECTIONS: Dict[str, type] = {"onpolicy": OnPolicyConfig, "trust_region": TrustRegionConfig,
+                             "offpolicy": OffPolicyConfig, "td3": TD3Config, "sac": SACConfig,
+                             "qlearning": QLearningConfig}
+#: a family key's flat name -> its section (the names are unique across the sections and the common keys)
+SECTION_OF: Dict[str, str] = {f.name: name for name, cls in SECTIONS.items() for f in fields(cls)}
+
+
+@dataclass(frozen=True)
 class Config:
+    """A run's whole configuration: the common keys every algorithm reads, then one section per
+    family (``cfg.onpolicy.clip``, ``cfg.offpolicy.buffer_size``, ...), ``pem`` and the sweep."""
+
     #: the environment: any name in ``envs.registered()``
     env: str = "spread"
     #: keyword arguments for envs.make (e.g. {"continuous": False})
@@ -73,37 +257,12 @@ class Config:
     total_steps: int = 2_000_000
     #: parallel environments per seed
     num_envs: int = 20
-    #: on-policy: steps per environment in one iteration's rollout (batch = num_envs x rollout_len)
-    rollout_len: int = 200
-    #: on-policy: passes over the batch per actor update
-    ppo_epoch: int = 5
-    #: on-policy: actor minibatches per pass (must divide the batch)
-    num_minibatch: int = 1
-    #: on-policy: passes over the batch per critic update
-    critic_epoch: int = 5
-    #: on-policy: critic minibatches per pass (must divide the batch)
-    critic_num_minibatch: int = 1
-    #: PPO's ratio clip epsilon, in (0, 1) (HATRPO and HAA2C ignore it; the critic's value clip uses it)
-    clip: float = 0.2
-    #: the entropy bonus c_entropy (PEM's warm start too)
-    entropy_coef: float = 0.01
-    #: the on-policy family: how the entropy in the actor objective (the bonus, and PEM's input) is
-    #: measured over a minibatch: "mean" over its samples, or "minibatch_sum", HARL's continuous-
-    #: action term before its 2024-10 fix: the sum over the minibatch's samples (per agent; MAPPO's
-    #: shared actor: over agents x samples), so the bonus is entropy_coef x the minibatch size
-    #: (printed at start). Discrete actions keep the mean, as HARL's term did; logged entropies are
-    #: per-sample means either way
-    entropy_measure: str = "mean"
     #: discount factor, in [0, 1]
     gamma: float = 0.99
-    #: GAE's lambda, in [0, 1]
-    gae_lambda: float = 0.95
     #: the actors' Adam learning rate
     actor_lr: float = 5e-4
     #: the critics' Adam learning rate
     critic_lr: float = 5e-4
-    #: on-policy: Adam's epsilon
-    adam_eps: float = 1e-5
     #: gradients are clipped to this global norm
     max_grad_norm: float = 10.0
     #: hidden layer widths of every MLP (actors, critics, Q networks)
@@ -112,112 +271,6 @@ class Config:
     activation: str = "relu"
     #: LayerNorm after each hidden layer (and on the inputs)
     layer_norm: bool = True
-    #: HARL's Gaussian std parametrisation: std = sigmoid(log_std / std_x) * std_y, log_std init std_x
-    std_x_coef: float = 1.0
-    #: HARL's Gaussian std scale: std = sigmoid(log_std / std_x_coef) * std_y_coef
-    std_y_coef: float = 0.5
-    #: HATRPO's trust region (HARL's definition and defaults; MPE files set kl_threshold 0.005):
-    #: the mean KL(old || new) a step may reach, the backtracking line search (ls_step fractions
-    #: backtrack_coeff**k; accept when the improvement exceeds accept_ratio x the expected one), and
-    #: the conjugate gradient on the damped Fisher-vector product
-    kl_threshold: float = 0.01
-    #: HATRPO: line-search fractions tried (backtrack_coeff ** k, k < ls_step)
-    ls_step: int = 10
-    #: HATRPO: the line search's step shrink factor, in (0, 1)
-    backtrack_coeff: float = 0.8
-    #: HATRPO: accept a step whose improvement exceeds this x the expected one
-    accept_ratio: float = 0.5
-    #: HATRPO: conjugate-gradient iterations
-    cg_iters: int = 10
-    #: HATRPO: damping added to the Fisher-vector product
-    cg_damping: float = 0.1
-    #: HATRPO: conjugate gradient stops below this residual
-    cg_residual_tol: float = 1e-10
-    #: the off-policy family (MATD3, HATD3, MASAC, DDQN, QMIX; HARL's off-policy defaults): a replay
-    #: buffer of buffer_size transitions per run, batches of replay_batch_size, warmup_steps env steps
-    #: of random actions first; an iteration = train_interval vectorised env steps, then
-    #: update_per_train x train_interval updates in groups of policy_freq (TD3's delayed actor);
-    #: targets move by polyak
-    buffer_size: int = 1_000_000
-    #: off-policy: transitions per gradient update
-    replay_batch_size: int = 1000
-    #: off-policy: env steps of uniformly random actions before learning
-    warmup_steps: int = 10_000
-    #: off-policy: vectorised env steps per iteration
-    train_interval: int = 50
-    #: off-policy: updates per env step of an iteration (update_per_train x train_interval per iteration)
-    update_per_train: int = 1
-    #: off-policy: target networks move by this fraction each update, in [0, 1]
-    polyak: float = 0.005
-    #: off-policy: the team reward is multiplied by this before it goes into the replay buffer, so
-    #: the learners' values and targets are on this scale (returns are reported unscaled); 1 = as is
-    reward_scale: float = 1.0
-    #: off-policy: a transition that ends an episode by truncation (the time limit) bootstraps from
-    #: the state it reached (true, HARL's and PyMARL's choice); false stores it as terminal, so the
-    #: targets see a finite-horizon return
-    bootstrap_truncated: bool = True
-    #: TD3: exploration noise, target-policy smoothing noise and its clip (all x half the action
-    #: range), actor update every policy_freq critic updates; HATD3's agent order fixed or random
-    expl_noise: float = 0.1
-    #: TD3: target-policy smoothing noise (x half the action range)
-    policy_noise: float = 0.2
-    #: TD3: the smoothing noise's clip (x half the action range)
-    noise_clip: float = 0.5
-    #: TD3: actor (and target) update every policy_freq critic updates
-    policy_freq: int = 2
-    #: HATD3: update the agents in a fixed order instead of a fresh random one
-    fixed_order: bool = False
-    #: MASAC: initial temperature, its learning rate, tuned automatically (target entropy -|A_i|)
-    alpha: float = 1.0
-    #: MASAC: the temperature's learning rate
-    alpha_lr: float = 3e-4
-    #: MASAC: tune the temperature automatically (target entropy -|A_i|)
-    auto_alpha: bool = True
-    #: DDQN / QMIX: epsilon-greedy from epsilon_start to epsilon_finish over epsilon_anneal_steps env
-    #: steps, one Q network shared by the agents (one-hot id appended) or one each, QMIX's mixer
-    epsilon_start: float = 1.0
-    #: DDQN / QMIX: the final epsilon of epsilon-greedy exploration
-    epsilon_finish: float = 0.05
-    #: DDQN / QMIX: env steps over which epsilon falls linearly
-    epsilon_anneal_steps: int = 100_000
-    #: DDQN / QMIX: one Q network for all agents (one-hot id appended) instead of one each
-    share_q_params: bool = True
-    #: QMIX: the mixer's embedding width
-    mixer_embed: int = 32
-    #: QMIX: the hypernetworks' hidden width
-    hypernet_hidden: int = 64
-    #: QMIX: scale of the initial kernels of the hypernetworks' weight outputs (1 = flax's default)
-    mixer_init_scale: float = 1.0
-    #: DDQN / QMIX: Huber TD loss, quadratic within this TD error and linear beyond (0 = the squared
-    #: TD error, the default)
-    td_huber_delta: float = 0.0
-    #: DDQN / QMIX: the Q networks' (and mixer's) Adam epsilon (1e-8, optax's and PyTorch's default)
-    #: and decoupled weight decay (AdamW; 0 = plain Adam, the default)
-    q_adam_eps: float = 1e-8
-    #: DDQN / QMIX: AdamW's decoupled weight decay (0 = plain Adam)
-    q_weight_decay: float = 0.0
-    #: QMIX: the mixer, "qmix" (the monotonic hypernetwork mixer) or "vdn" (Q_tot = sum_i Q_i, no
-    #: parameters: VDN, Sunehag et al., 2018)
-    mixer: str = "qmix"
-    #: DDQN / QMIX: copy the online networks into the targets every this many updates (a hard
-    #: update, PyMARL's and JaxMARL's choice); 0 (the default) moves them by polyak every update
-    target_update_every: int = 0
-    #: DDQN / QMIX: with beta > 0 each agent's next-state value in the target is the softmax
-    #: expectation ``sum_a softmax(beta Q_i(o'_i, .))_a Q'_i(o'_i, a)`` over its legal actions (online
-    #: values weigh, target values are weighed) instead of the target value of the online argmax;
-    #: a smaller beta leans less on the maximum (large beta: the double-Q target); 0 (the default)
-    #: is the double-Q target
-    target_softmax_beta: float = 0.0
-    #: on-policy critic: the Huber loss's delta (on normalised targets)
-    huber_delta: float = 10.0
-    #: on-policy critic: Huber loss (else the squared error)
-    use_huber: bool = True
-    #: on-policy critic: HARL's clipped value loss (max of clipped and unclipped)
-    value_clip: bool = True
-    #: on-policy critic: normalise the value targets (HARL's ValueNorm)
-    value_norm: bool = True
-    #: on-policy critic: the value loss's weight
-    value_loss_coef: float = 1.0
     #: how per-agent rewards become the team reward the critic learns: "mean" or "sum"
     reward_reduce: str = "mean"
     #: deterministic evaluation every this many iterations (and always at the end)
@@ -228,6 +281,18 @@ class Config:
     #: after each. A multiple of eval_every; 0 = the whole run in one chunk, no checkpoints;
     #: None (default) = the multiple of eval_every nearest to 50
     checkpoint_every: Optional[int] = None
+    #: the on-policy family's section (``onpolicy.*`` keys, ``OnPolicyConfig``)
+    onpolicy: OnPolicyConfig = field(default_factory=OnPolicyConfig)
+    #: HATRPO's trust region (``trust_region.*`` keys, ``TrustRegionConfig``)
+    trust_region: TrustRegionConfig = field(default_factory=TrustRegionConfig)
+    #: the off-policy family's replay and update schedule (``offpolicy.*`` keys, ``OffPolicyConfig``)
+    offpolicy: OffPolicyConfig = field(default_factory=OffPolicyConfig)
+    #: MATD3 / HATD3 (``td3.*`` keys, ``TD3Config``)
+    td3: TD3Config = field(default_factory=TD3Config)
+    #: MASAC (``sac.*`` keys, ``SACConfig``)
+    sac: SACConfig = field(default_factory=SACConfig)
+    #: DDQN / QMIX (``qlearning.*`` keys, ``QLearningConfig``)
+    qlearning: QLearningConfig = field(default_factory=QLearningConfig)
     #: the PEM settings (``pem.*`` keys, ``PEMConfig``)
     pem: PEMConfig = field(default_factory=PEMConfig)
     #: a hyperparameter sweep: dotted key -> values (only ``SWEEPABLE`` keys, which change neither
@@ -239,13 +304,14 @@ class Config:
     # ---- derived ---------------------------------------------------------------------------
     @property
     def batch_size(self) -> int:
-        return self.num_envs * self.rollout_len
+        return self.num_envs * self.onpolicy.rollout_len
 
     @property
     def iteration_steps(self) -> int:
         """Environment steps one iteration takes per seed: the on-policy rollout (``batch_size``), or
         the off-policy family's ``train_interval`` vectorised steps."""
-        return self.num_envs * (self.train_interval if spec(self.algo).family == "offpolicy" else self.rollout_len)
+        offpolicy = spec(self.algo).family == "offpolicy"
+        return self.num_envs * (self.offpolicy.train_interval if offpolicy else self.onpolicy.rollout_len)
 
     @property
     def num_iterations(self) -> int:
@@ -269,10 +335,35 @@ class Config:
         return self.seeds * len(self.sweep_points())
 
     def at_point(self, point: Mapping[str, Any]) -> "Config":
-        """This config with the dotted ``point`` values set (and no sweep)."""
-        top = {k: v for k, v in point.items() if not k.startswith("pem.")}
-        pem = {k.removeprefix("pem."): v for k, v in point.items() if k.startswith("pem.")}
-        return dataclasses.replace(self, sweep={}, pem=dataclasses.replace(self.pem, **pem), **top)
+        """This config with the ``point`` values set (and no sweep); the values may be traced."""
+        return self.replace(sweep={}, **point)
+
+    def replace(self, **changes: Any) -> "Config":
+        """This config with ``changes`` set as given (not coerced, not validated: the values may be
+        traced), each key flat (``clip``, ``buffer_size``), dotted (``onpolicy.clip``, ``pem.beta``)
+        or a common key / whole section. Use ``apply_overrides`` for values from a file or the CLI."""
+        top: Dict[str, Any] = {}
+        inner: Dict[str, Dict[str, Any]] = {}
+        for key, value in changes.items():
+            section, _, name = key.rpartition(".")
+            section = section or SECTION_OF.get(name, "")
+            if section:
+                inner.setdefault(section, {})[name] = value
+            else:
+                top[key] = value
+        for section, values in inner.items():
+            if section not in (*SECTIONS, "pem"):
+                raise ConfigError(f"config: unknown section {section!r} in {sorted(values)}; sections: "
+                                  f"{', '.join((*SECTIONS, 'pem'))}")
+            top[section] = dataclasses.replace(top.get(section, getattr(self, section)), **values)
+        return dataclasses.replace(self, **top)
+
+    def __getattr__(self, name: str):
+        # reached only for names that are not fields: a family key read flat names its section
+        if name in SECTION_OF:
+            raise AttributeError(f"Config has no attribute {name!r}: it is a key of the "
+                                 f"{SECTION_OF[name]!r} section, cfg.{SECTION_OF[name]}.{name}")
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     @property
     def sequential(self) -> bool:
@@ -351,25 +442,55 @@ def _field_types(cls) -> Dict[str, Any]:
     return out
 
 
+def sectioned(overrides: Mapping[str, Any]) -> Dict[str, Any]:
+    """``overrides`` with every flat family key moved into its section's table (``{"clip": 0.1}`` ->
+    ``{"onpolicy": {"clip": 0.1}}``), later keys winning; other keys as given."""
+    out: Dict[str, Any] = {}
+    for key, value in overrides.items():
+        section = SECTION_OF.get(key)
+        if section is not None:
+            key, value = section, {key: value}
+        if key in SECTIONS and isinstance(value, Mapping):
+            before = out.get(key, {})
+            before = dataclasses.asdict(before) if dataclasses.is_dataclass(before) else before
+            value = {**before, **value}
+        out[key] = value
+    return out
+
+
 def apply_overrides(base, overrides: Mapping[str, Any], prefix: str = ""):
-    """``base`` (a ``Config`` or ``PEMConfig``) with ``overrides`` applied (nested tables for
-    ``pem`` / ``env_kwargs`` / ``sweep``; values coerced to each field's type); unknown keys and
-    wrong types are a ConfigError. Not validated: see ``validate``."""
+    """``base`` (a ``Config``, one of its sections or a ``PEMConfig``) with ``overrides`` applied:
+    flat or sectioned family keys (``clip`` or ``onpolicy = {clip = ...}``), nested tables for
+    ``pem`` / ``env_kwargs`` / ``sweep``; values coerced to each field's type. Unknown keys and wrong
+    types are a ConfigError naming the key. Not validated: see ``validate``."""
+    top = isinstance(base, Config)
+    if top:
+        overrides = sectioned(overrides)
     names = [f.name for f in fields(base)]
     types = _field_types(type(base))
     changes: Dict[str, Any] = {}
     for key, value in overrides.items():
         full = prefix + key
         if key not in names:
-            valid = ", ".join(prefix + n for n in names)
-            raise ConfigError(f"config: unknown key {full!r}; valid keys: {valid}")
-        if key == "pem":
-            if isinstance(value, PEMConfig):
+            valid = [prefix + n for n in names if n not in SECTIONS]
+            if top:
+                valid += [*SECTION_OF, f"(or dotted: {', '.join(f'{s}.*' for s in SECTIONS)})"]
+            raise ConfigError(f"config: unknown key {full!r}; valid keys: {', '.join(valid)}")
+        if top and (key == "pem" or key in SECTIONS):
+            if isinstance(value, types[key]):
                 changes[key] = value
                 continue
             if not isinstance(value, Mapping):
-                _fail(full, value, "expected a table of pem.* keys")
-            changes[key] = apply_overrides(getattr(base, key) if not changes.get(key) else changes[key], value, "pem.")
+                _fail(full, value, f"expected a table of {key}.* keys")
+            section = changes.get(key, getattr(base, key))
+            if key == "pem":
+                changes[key] = apply_overrides(section, value, "pem.")
+            else:   # a family key keeps its flat name in messages, as it is documented
+                unknown = [k for k in value if k not in SECTION_OF or SECTION_OF[k] != key]
+                if unknown:
+                    raise ConfigError(f"config: unknown key {key + '.' + unknown[0]!r}; the {key} section's keys: "
+                                      f"{', '.join(f.name for f in fields(section))}")
+                changes[key] = apply_overrides(section, value)
         elif key == "env_kwargs":
             if not isinstance(value, Mapping):
                 _fail(full, value, "expected a table of environment keywords")
@@ -400,6 +521,8 @@ def _parse_sweep(value: Any) -> Dict[str, Tuple[float, ...]]:
         _fail("sweep", value, "expected a table of KEY = [values], e.g. --sweep pem.beta=0,0.5,0.9")
     out = {}
     for key, values in value.items():
+        section, _, name = key.partition(".")
+        key = name if section in SECTIONS else key     # onpolicy.clip is spelt clip
         if key not in SWEEPABLE:
             _fail(f"sweep.{key}", values, f"a sweep key must change neither shapes nor control flow; sweepable: "
                                           f"{', '.join(SWEEPABLE)}")
@@ -415,9 +538,9 @@ def _parse_sweep(value: Any) -> Dict[str, Tuple[float, ...]]:
 
 def validate(cfg: Config) -> Config:
     """Raise ConfigError naming the first impossible value. Cheap: imports envs only. With a sweep,
-    every point of its grid is checked. The keys are checked section by section (``SECTIONS``):
-    the environment, the common keys, the on-policy and trust-region keys, the off-policy family's
-    (for its algorithms), and ``pem.*``."""
+    every point of its grid is checked. The keys are checked section by section: the environment,
+    the common keys, the on-policy and trust-region sections, the off-policy family's sections (for
+    its algorithms), and ``pem.*``; messages name the keys flat, as they are documented."""
     if cfg.sweep:
         _parse_sweep(dict(cfg.sweep))
         for point in cfg.sweep_points():
@@ -429,11 +552,14 @@ def validate(cfg: Config) -> Config:
         return cfg
     env = _validate_env(cfg)
     _validate_common(cfg)
+    _validate_onpolicy(cfg)
     _validate_trust_region(cfg)
     if spec(cfg.algo).family == "offpolicy":
         _validate_offpolicy(cfg, env)
-    _validate_onpolicy(cfg)
     _validate_pem(cfg.pem)
+    # after the sections: an iteration's steps are the family's (rollout_len or train_interval)
+    if cfg.num_iterations * cfg.iteration_steps >= 2**31:  # step counters are int32 on device
+        _fail("total_steps", cfg.total_steps, "must stay below 2**31 env steps per seed (int32 counters)")
     return cfg
 
 
@@ -479,21 +605,15 @@ def _validate_common(cfg: Config) -> None:
     networks, the optimisers' shared settings, checkpoints."""
     if cfg.algo not in ALGOS:
         _fail("algo", cfg.algo, f"valid algorithms: {', '.join(ALGOS)}")
-    _positive_ints(cfg, ("seeds", "total_steps", "num_envs", "rollout_len", "ppo_epoch", "num_minibatch",
-                         "critic_epoch", "critic_num_minibatch", "eval_every", "eval_episodes"))
+    _positive_ints(cfg, ("seeds", "total_steps", "num_envs", "eval_every", "eval_episodes"))
     if cfg.seed_offset < 0:
         _fail("seed_offset", cfg.seed_offset, "must be an integer >= 0 (the index of the first seed)")
-    _finite(cfg, ("actor_lr", "critic_lr", "adam_eps", "max_grad_norm", "huber_delta", "std_x_coef", "std_y_coef",
-                  "kl_threshold"), strict=True)
-    for key in ("gamma", "gae_lambda"):
-        v = getattr(cfg, key)
-        if not (0 <= v <= 1):
-            _fail(key, v, "must lie in [0, 1]")
+    _finite(cfg, ("actor_lr", "critic_lr", "max_grad_norm"), strict=True)
+    if not (0 <= cfg.gamma <= 1):
+        _fail("gamma", cfg.gamma, "must lie in [0, 1]")
     if cfg.checkpoint_every is not None and (cfg.checkpoint_every < 0 or cfg.checkpoint_every % cfg.eval_every):
         _fail("checkpoint_every", cfg.checkpoint_every,
               f"must be 0 (no checkpoints) or a positive multiple of eval_every={cfg.eval_every}")
-    if cfg.num_iterations * cfg.iteration_steps >= 2**31:  # step counters are int32 on device
-        _fail("total_steps", cfg.total_steps, "must stay below 2**31 env steps per seed (int32 counters)")
     if not cfg.hidden or any(h < 1 for h in cfg.hidden):
         _fail("hidden", list(cfg.hidden), "must be a non-empty list of positive layer widths")
     if cfg.activation not in ACTIVATIONS:
@@ -503,26 +623,34 @@ def _validate_common(cfg: Config) -> None:
 
 
 def _validate_trust_region(cfg: Config) -> None:
-    """HATRPO's step (``kl_threshold`` is checked with the common positive numbers)."""
-    _positive_ints(cfg, ("ls_step", "cg_iters"))
-    if not (0 < cfg.backtrack_coeff < 1):
-        _fail("backtrack_coeff", cfg.backtrack_coeff, "must lie in (0, 1)")
-    _finite(cfg, ("accept_ratio", "cg_damping", "cg_residual_tol"), strict=False)
+    """HATRPO's step (the ``trust_region`` section)."""
+    tr = cfg.trust_region
+    _finite(tr, ("kl_threshold",), strict=True)
+    _positive_ints(tr, ("ls_step", "cg_iters"))
+    if not (0 < tr.backtrack_coeff < 1):
+        _fail("backtrack_coeff", tr.backtrack_coeff, "must lie in (0, 1)")
+    _finite(tr, ("accept_ratio", "cg_damping", "cg_residual_tol"), strict=False)
     if spec(cfg.algo).learner == "trust_region" and cfg.pem.mode == "gradient":
         _fail("pem.mode", cfg.pem.mode, "hatrpo takes one trust-region step on a scalar objective: use off or scalar")
 
 
 def _validate_onpolicy(cfg: Config) -> None:
-    """The on-policy family's objective, entropy term, critic loss and minibatches."""
-    if not (0 < cfg.clip < 1):
-        _fail("clip", cfg.clip, "must lie in (0, 1)")
-    _finite(cfg, ("entropy_coef",), strict=False)
-    if cfg.entropy_measure not in ENTROPY_MEASURES:
-        _fail("entropy_measure", cfg.entropy_measure, f"valid: {', '.join(ENTROPY_MEASURES)}")
-    _finite(cfg, ("value_loss_coef",), strict=False)
+    """The on-policy family's rollout, objective, entropy term, critic loss and minibatches (the
+    ``onpolicy`` section)."""
+    op = cfg.onpolicy
+    _positive_ints(op, ("rollout_len", "ppo_epoch", "num_minibatch", "critic_epoch", "critic_num_minibatch"))
+    _finite(op, ("adam_eps", "huber_delta", "std_x_coef", "std_y_coef"), strict=True)
+    if not (0 <= op.gae_lambda <= 1):
+        _fail("gae_lambda", op.gae_lambda, "must lie in [0, 1]")
+    if not (0 < op.clip < 1):
+        _fail("clip", op.clip, "must lie in (0, 1)")
+    _finite(op, ("entropy_coef",), strict=False)
+    if op.entropy_measure not in ENTROPY_MEASURES:
+        _fail("entropy_measure", op.entropy_measure, f"valid: {', '.join(ENTROPY_MEASURES)}")
+    _finite(op, ("value_loss_coef",), strict=False)
     for key in ("num_minibatch", "critic_num_minibatch"):
-        if cfg.batch_size % getattr(cfg, key):
-            _fail(key, getattr(cfg, key), f"must divide the batch num_envs*rollout_len = {cfg.batch_size}")
+        if cfg.batch_size % getattr(op, key):
+            _fail(key, getattr(op, key), f"must divide the batch num_envs*rollout_len = {cfg.batch_size}")
 
 
 def _validate_pem(p: "PEMConfig") -> None:
@@ -539,7 +667,8 @@ def _validate_pem(p: "PEMConfig") -> None:
 
 
 def _validate_offpolicy(cfg: Config, env) -> None:
-    """The off-policy family's replay, targets, exploration and learners (for its algorithms only)."""
+    """The off-policy family (for its algorithms only): the ``offpolicy`` section (replay, update
+    schedule, targets), then ``td3``, ``sac`` and ``qlearning``."""
     (needs,) = spec(cfg.algo).action_spaces   # each off-policy algorithm trains on one
     if (needs == "continuous") != bool(env.continuous):
         _fail("algo", cfg.algo, f"needs {needs} actions but {cfg.env} is set to "
@@ -547,61 +676,69 @@ def _validate_offpolicy(cfg: Config, env) -> None:
                                 + (" (drop --discrete)" if needs == "continuous" else " (add --discrete)"))
     if cfg.pem.mode != "off":
         _fail("pem.mode", cfg.pem.mode, f"{cfg.algo} has no PEM variant: use off")
-    if cfg.entropy_measure != "mean":
-        _fail("entropy_measure", cfg.entropy_measure, f"measures the on-policy family's entropy term; {cfg.algo} "
-                                                      f"has none (use mean)")
-    _positive_ints(cfg, ("buffer_size", "replay_batch_size", "train_interval", "update_per_train", "policy_freq",
-                         "mixer_embed", "hypernet_hidden"))
-    if cfg.mixer not in ("qmix", "vdn"):
-        _fail("mixer", cfg.mixer, "must be qmix (the monotonic hypernetwork mixer) or vdn (the sum)")
-    if cfg.mixer != "qmix" and cfg.algo != "qmix":
-        _fail("mixer", cfg.mixer, f"mixes QMIX's values only; {cfg.algo} has no mixer (use --algo qmix)")
+    if cfg.onpolicy.entropy_measure != "mean":
+        _fail("entropy_measure", cfg.onpolicy.entropy_measure, f"measures the on-policy family's entropy term; "
+                                                               f"{cfg.algo} has none (use mean)")
+    off, td3, sac, q = cfg.offpolicy, cfg.td3, cfg.sac, cfg.qlearning
+    _positive_ints(off, ("buffer_size", "replay_batch_size", "train_interval", "update_per_train", "policy_freq"))
+    if off.warmup_steps < 0:
+        _fail("warmup_steps", off.warmup_steps, "must be an integer >= 0")
+    if off.replay_batch_size > off.buffer_size:
+        _fail("replay_batch_size", off.replay_batch_size, f"must not exceed buffer_size={off.buffer_size}")
+    updates = off.update_per_train * off.train_interval
+    if updates % off.policy_freq:
+        _fail("policy_freq", off.policy_freq, f"must divide update_per_train x train_interval = {updates} (the "
+                                              f"updates of an iteration come in groups of policy_freq)")
+    if not 0 <= off.polyak <= 1:
+        _fail("polyak", off.polyak, "must lie in [0, 1]")
+    _finite(off, ("reward_scale",), strict=True)
+    _finite(td3, ("expl_noise", "policy_noise", "noise_clip"), strict=False)
+    _finite(sac, ("alpha", "alpha_lr"), strict=True)
+    _positive_ints(q, ("mixer_embed", "hypernet_hidden"))
+    if q.mixer not in ("qmix", "vdn"):
+        _fail("mixer", q.mixer, "must be qmix (the monotonic hypernetwork mixer) or vdn (the sum)")
+    if q.mixer != "qmix" and cfg.algo != "qmix":
+        _fail("mixer", q.mixer, f"mixes QMIX's values only; {cfg.algo} has no mixer (use --algo qmix)")
     for key, why in (("target_update_every", "'s targets follow polyak"),
                      ("target_softmax_beta", " has no maximum in its target")):
-        if getattr(cfg, key) and cfg.algo not in ("ddqn", "qmix"):
-            _fail(key, getattr(cfg, key), f"applies to DDQN / QMIX only; {cfg.algo}{why} (set it to 0)")
-    for key in ("warmup_steps", "epsilon_anneal_steps", "target_update_every"):
-        if getattr(cfg, key) < 0:
-            _fail(key, getattr(cfg, key), "must be an integer >= 0")
-    if cfg.replay_batch_size > cfg.buffer_size:
-        _fail("replay_batch_size", cfg.replay_batch_size, f"must not exceed buffer_size={cfg.buffer_size}")
-    updates = cfg.update_per_train * cfg.train_interval
-    if updates % cfg.policy_freq:
-        _fail("policy_freq", cfg.policy_freq, f"must divide update_per_train x train_interval = {updates} (the "
-                                              f"updates of an iteration come in groups of policy_freq)")
-    for key in ("polyak", "epsilon_start", "epsilon_finish"):
-        if not 0 <= getattr(cfg, key) <= 1:
-            _fail(key, getattr(cfg, key), "must lie in [0, 1]")
-    _finite(cfg, ("expl_noise", "policy_noise", "noise_clip", "td_huber_delta", "q_weight_decay",
-                  "target_softmax_beta"), strict=False)
-    _finite(cfg, ("alpha", "alpha_lr", "mixer_init_scale", "reward_scale", "q_adam_eps"), strict=True)
+        if getattr(q, key) and cfg.algo not in ("ddqn", "qmix"):
+            _fail(key, getattr(q, key), f"applies to DDQN / QMIX only; {cfg.algo}{why} (set it to 0)")
+    for key in ("epsilon_anneal_steps", "target_update_every"):
+        if getattr(q, key) < 0:
+            _fail(key, getattr(q, key), "must be an integer >= 0")
+    for key in ("epsilon_start", "epsilon_finish"):
+        if not 0 <= getattr(q, key) <= 1:
+            _fail(key, getattr(q, key), "must lie in [0, 1]")
+    _finite(q, ("td_huber_delta", "q_weight_decay", "target_softmax_beta"), strict=False)
+    _finite(q, ("mixer_init_scale", "q_adam_eps"), strict=True)
 
 
 def env_defaults(env: str) -> Dict[str, Any]:
     """The per-environment config file (``configs/<env>.toml``, with ``|`` written ``_`` so that
-    ``humanoid_9|8`` reads ``humanoid_9_8.toml``), or {} when there is none. A file with
-    ``extends = "<other env>"`` starts from that env's file; its own keys win, key by key inside
-    the ``[pem]``, ``[env_kwargs]`` and ``[algo.<name>]`` tables."""
+    ``humanoid_9|8`` reads ``humanoid_9_8.toml``), or {} when there is none, with its family keys in
+    their sections (``sectioned``; the file may write them flat or under ``[onpolicy]`` etc.). A file
+    with ``extends = "<other env>"`` starts from that env's file; its own keys win, key by key inside
+    the tables (``[pem]``, ``[env_kwargs]``, the sections and each ``[algo.<name>]``)."""
     path = CONFIG_DIR / f"{env.replace('|', '_')}.toml"
     if not path.exists():
         return {}
     with open(path, "rb") as f:
         data = tomllib.load(f)
     base = data.pop("extends", None)
-    if base:
-        # tables merge key by key with the base file's: [pem], [env_kwargs] and each [algo.<name>]
-        merged = env_defaults(base)
-        pem = {**merged.get("pem", {}), **data.pop("pem", {})}
-        env_kwargs = {**merged.get("env_kwargs", {}), **data.pop("env_kwargs", {})}
-        algo = dict(merged.get("algo", {}))
-        for name, table in data.pop("algo", {}).items():
-            algo[name] = {**algo.get(name, {}), **table}
-        merged.update(data)
-        for key, table in (("pem", pem), ("env_kwargs", env_kwargs), ("algo", algo)):
-            if table:
-                merged[key] = table
-        return merged
-    return data
+    algo = {name: sectioned(table) for name, table in data.pop("algo", {}).items()}
+    data = sectioned(data)
+    merged = env_defaults(base) if base else {}
+    for key, value in data.items():
+        before = merged.get(key)
+        merged[key] = {**before, **value} if isinstance(before, Mapping) and isinstance(value, Mapping) else value
+    if algo or "algo" in merged:
+        tables = dict(merged.get("algo", {}))
+        for name, table in algo.items():
+            before = tables.get(name, {})
+            tables[name] = {k: ({**before[k], **v} if isinstance(before.get(k), Mapping) and isinstance(v, Mapping)
+                                else v) for k, v in {**before, **table}.items()}
+        merged["algo"] = tables
+    return merged
 
 
 def load_config(env: str = "spread", algo: str = "pem_happo", overrides: Optional[Mapping[str, Any]] = None,

@@ -122,7 +122,7 @@ def test_sequential_update_matches_python_loop():
             lp = policy.log_prob(a, out, std, am)
             r = jnp.exp(lp - old)
             l_clip = jnp.mean(factor * jnp.minimum(r * adv, jnp.clip(r, 0.8, 1.2) * adv))
-            return -(l_clip + cfg.entropy_coef * jnp.mean(policy.entropy(out, std, am)))
+            return -(l_clip + cfg.onpolicy.entropy_coef * jnp.mean(policy.entropy(out, std, am)))
 
         u, _ = tx.update(jax.grad(loss)(p), o, p)
         p = optax.apply_updates(p, u)

@@ -193,7 +193,7 @@ def test_learning_check_tiny_run(tmp_path, monkeypatch, capsys):
 
     def tiny(env, algo, steps, seeds, version="v3"):  # a minuscule network/batch, the script's logic unchanged
         cfg = real(env, algo, steps, seeds, version)
-        return dataclasses.replace(cfg, num_envs=2, rollout_len=8, hidden=(8,), eval_episodes=2, eval_every=1)
+        return cfg.replace(num_envs=2, rollout_len=8, hidden=(8,), eval_episodes=2, eval_every=1)
 
     monkeypatch.setattr(lc, "config_for", tiny)
     lc.main(["--steps", "32", "--seeds", "2", "--envs", "spread", "--algos", "mappo", "--out", str(tmp_path / "res"),
@@ -216,7 +216,7 @@ def test_mpe_table1_tiny_run_resume_and_pem_comparison(tmp_path, monkeypatch, ca
 
     def tiny(env, algo, steps, seeds, version="v2", seed_offset=0, entropy_measure="mean"):
         cfg = real(env, algo, steps, seeds, version, seed_offset, entropy_measure)
-        return dataclasses.replace(cfg, num_envs=2, rollout_len=8, hidden=(8,), eval_episodes=2, eval_every=1)
+        return cfg.replace(num_envs=2, rollout_len=8, hidden=(8,), eval_episodes=2, eval_every=1)
 
     monkeypatch.setattr(t1, "config_for", tiny)
     argv = ["--steps", "32", "--seeds", "3", "--envs", "spread", "--algos", "happo,pem_happo",
@@ -256,8 +256,8 @@ def test_mpe_table1_tiny_run_resume_and_pem_comparison(tmp_path, monkeypatch, ca
     assert "--entropy-measure mean" in capsys.readouterr().err
     assert res["args"]["entropy_measure"] == "mean"
     summed = real("spread", "happo", 32, 1, entropy_measure="minibatch_sum")
-    assert summed.entropy_measure == "minibatch_sum"
-    assert real("spread", "matd3", 32, 1, entropy_measure="minibatch_sum").entropy_measure == "mean"
+    assert summed.onpolicy.entropy_measure == "minibatch_sum"
+    assert real("spread", "matd3", 32, 1, entropy_measure="minibatch_sum").onpolicy.entropy_measure == "mean"
     # the same three HAPPO seeds trained in two parts (seeds 0-1, then seed 2 alone) and merged are
     # the three-seed call's seeds: per-seed curves equal (up to float rounding of the batched ops)
     def part(name, seeds, offset):
@@ -320,7 +320,7 @@ def test_pem_ablation_and_entropy_noise_tiny_runs(tmp_path, monkeypatch, capsys)
     real = ab.mode_config
 
     def tiny(*args):
-        return dataclasses.replace(real(*args), num_envs=2, rollout_len=8, hidden=(8,), eval_episodes=2, eval_every=1)
+        return real(*args).replace(num_envs=2, rollout_len=8, hidden=(8,), eval_episodes=2, eval_every=1)
 
     monkeypatch.setattr(ab, "mode_config", tiny)
     res_dir = tmp_path / "res"
@@ -450,8 +450,8 @@ def test_mamujoco_study_tiny_run(tmp_path, monkeypatch, capsys):
 
     def tiny(env, algo, steps, seeds):
         cfg = real(env, algo, steps, seeds)
-        return dataclasses.replace(cfg, num_envs=2, rollout_len=8, hidden=(8,), eval_episodes=1, eval_every=1,
-                                   env_kwargs={"max_steps": 20})
+        return cfg.replace(num_envs=2, rollout_len=8, hidden=(8,), eval_episodes=1, eval_every=1,
+                           env_kwargs={"max_steps": 20})
 
     monkeypatch.setattr(ms, "config_for", tiny)
     ms.main(["--steps", "16", "--seeds", "2", "--envs", "hopper_3x1", "--algos", "happo",

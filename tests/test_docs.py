@@ -4,7 +4,7 @@ README is a landing page whose first lines are the two commands a newcomer needs
 import dataclasses
 
 from conftest import ROOT
-from pemjax.config import Config, PEMConfig
+from pemjax.config import SECTIONS, Config, PEMConfig
 from pemjax.cli.options import BEGIN, END, block, field_docs
 
 
@@ -16,7 +16,7 @@ def test_usage_holds_the_generated_option_reference():
 
 
 def test_every_config_key_is_documented():
-    for cls in (Config, PEMConfig):
+    for cls in (Config, PEMConfig, *SECTIONS.values()):
         docs = field_docs(cls)
         missing = [f.name for f in dataclasses.fields(cls) if not docs.get(f.name)]
         assert not missing, f"{cls.__name__} fields without a `#:` doc: {missing}"

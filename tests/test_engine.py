@@ -33,7 +33,7 @@ class Counter:
     poison_at = 0
 
     def __init__(self, cfg, env):
-        self.env, self.scale = env, cfg.entropy_coef   # a hyperparameter, so that sweeps show
+        self.env, self.scale = env, cfg.onpolicy.entropy_coef   # a hyperparameter, so that sweeps show
 
     def init(self, key):
         return CounterState(w=jnp.zeros((self.env.num_agents,)), key=key, iteration=jnp.zeros((), jnp.int32))

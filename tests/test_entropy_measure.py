@@ -72,7 +72,7 @@ def test_minibatch_sum_is_harls_broadcast_term(algo):
     else:
         ref = np.mean([harl_prefix_entropy(ent[:, i], np.ones((B, 1))) for i in range(N)])
         assert upd.entropy_scale == B
-    assert float(met["pem_term"]) == pytest.approx(cfg.entropy_coef * ref, rel=1e-5)
+    assert float(met["pem_term"]) == pytest.approx(cfg.onpolicy.entropy_coef * ref, rel=1e-5)
     # the transcription really is the sum (any active masks with a nonzero total give the same)
     assert harl_prefix_entropy(ent[:, 0], np.ones((B, 1))) == pytest.approx(ent[:, 0].sum(), rel=1e-6)
     assert harl_prefix_entropy(ent[:, 0], (np.arange(B) % 3 > 0)[:, None] * 1.0) == pytest.approx(ent[:, 0].sum(),
@@ -125,7 +125,7 @@ def test_hatrpo_measures_its_whole_batch():
     ref = np.mean([harl_prefix_entropy(ent[:, i], np.ones((B, 1))) for i in range(N)])
     assert float(m_sum["pem_term"]) == pytest.approx(0.02 * ref, rel=1e-5)
     plain = load_config("spread", "hatrpo", {"entropy_measure": "minibatch_sum"})
-    assert plain.entropy_coef == 0.0 and plain.pem.mode == "off"
+    assert plain.onpolicy.entropy_coef == 0.0 and plain.pem.mode == "off"
 
 
 def test_discrete_actions_keep_the_mean():

@@ -75,7 +75,7 @@ def test_td3_target_and_critic_loss_match_numpy():
     scale = 0.5                                                   # spread's box [0, 1]
     mu = np.stack([0.5 + scale * np.tanh(_np_mlp(_take(ls["target_actor"], i), np.asarray(batch["next_obs"])[:, i]))
                    for i in range(n)], axis=1)
-    a_next = np.clip(mu + np.clip(cfg.policy_noise * scale * eps, -cfg.noise_clip * scale, cfg.noise_clip * scale), 0, 1)
+    a_next = np.clip(mu + np.clip(cfg.td3.policy_noise * scale * eps, -cfg.td3.noise_clip * scale, cfg.td3.noise_clip * scale), 0, 1)
     x_next = np.concatenate([np.asarray(batch["next_gs"]), a_next.reshape(b, -1)], axis=1)
     q_next = np.min([_np_mlp(_take(ls["target_critic"], k), x_next)[:, 0] for k in range(2)], axis=0)
     y = np.asarray(batch["reward"]) + cfg.gamma * (1 - np.asarray(batch["terminated"])) * q_next
@@ -91,9 +91,9 @@ def test_td3_target_smoothing_noise_stays_clipped():
     mu = np.asarray(td3.act(ls["target_actor"], obs))
     a = np.asarray(td3.target_actions(ls["target_actor"], obs, jax.random.PRNGKey(2)))
     moved = np.abs(a - mu)
-    assert moved.max() <= cfg.noise_clip * td3.scale + 1e-6             # never beyond the clip...
+    assert moved.max() <= cfg.td3.noise_clip * td3.scale + 1e-6             # never beyond the clip...
     inside = (mu > 0.05) & (mu < 0.95)                                  # ...and at it where the box allows
-    assert np.mean(np.isclose(moved[inside], cfg.noise_clip * td3.scale, atol=1e-6)) > 0.9
+    assert np.mean(np.isclose(moved[inside], cfg.td3.noise_clip * td3.scale, atol=1e-6)) > 0.9
     assert a.min() >= 0.0 and a.max() <= 1.0
 
 
@@ -252,11 +252,10 @@ def test_softmax_target_matches_numpy_respects_the_action_mask_and_tends_to_doub
         assert losses[beta] == pytest.approx(loss, rel=1e-4)
     assert losses[1e5] == pytest.approx(losses[0.0], rel=1e-5) and abs(losses[2.0] - losses[0.0]) > 1e-3
     # traced (as in a sweep), beta picks the same target: a select between the two
-    import dataclasses
     from pemjax.algorithms.qlearning import QLearning
 
     def traced(beta):
-        learner = QLearning(dataclasses.replace(cfg, target_softmax_beta=beta), fam.env, mix=False)
+        learner = QLearning(cfg.replace(target_softmax_beta=beta), fam.env, mix=False)
         learner.amask = jnp.asarray(mask)
         return learner.update(jax.random.PRNGKey(2), ls, jax.tree_util.tree_map(lambda v: v[None], batch))[1]["q_loss"]
 

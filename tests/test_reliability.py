@@ -166,7 +166,7 @@ def _largest_file(d: Path) -> Path:
     ("flip", "corrupt"),
     ("delete_file", "incomplete"),
     ("manifest", "manifest"),
-    ("metrics_torn", "unreadable"),
+    ("metrics_garbled", "unreadable"),
     ("metrics_short", "does not hold every"),
 ])
 def test_damaged_run_directory_one_line_error_nothing_changed(runs, tmp_path, capsys, damage, needle):
@@ -184,9 +184,9 @@ def test_damaged_run_directory_one_line_error_nothing_changed(runs, tmp_path, ca
         _largest_file(c / "2").unlink()
     elif damage == "manifest":
         (c / "2.manifest.json").write_text("{not json")
-    elif damage == "metrics_torn":   # what a non-atomic append could leave: half a line
-        with open(run / "metrics.jsonl", "a") as fh:
-            fh.write('{"iteration": 5, "se')
+    elif damage == "metrics_garbled":   # a line in the middle, not a torn last one: damage
+        lines = (run / "metrics.jsonl").read_text().splitlines(keepends=True)
+        (run / "metrics.jsonl").write_text("".join(lines[:1] + ['{"iteration": 1, "se\n'] + lines[2:]))
     elif damage == "metrics_short":
         lines = (run / "metrics.jsonl").read_text().splitlines(keepends=True)
         (run / "metrics.jsonl").write_text("".join(lines[:1]))
@@ -274,21 +274,30 @@ def test_atomic_write_crash_leaves_old_file(tmp_path, monkeypatch):
     assert f.read_text() == "old"
 
 
-def test_metrics_append_crash_leaves_old_file(tmp_path, monkeypatch):
-    from pemjax.config import load_config
-    cfg = load_config("spread", "happo", {**SMALL, "seeds": 1, "total_steps": 80})
-    log = MetricsLog(tmp_path / "metrics.jsonl", cfg.seeds)
-    met = {"iteration": np.array([[1, 2]]), "critic_loss": np.array([[0.5, 0.25]])}
-    ev = {"eval_iteration": np.array([[2]]), "eval_return": np.array([[-50.0]]), "env_steps": np.array([[80]])}
-    log.append(met, ev)
-    old = (tmp_path / "metrics.jsonl").read_bytes()
-    assert len(old.splitlines()) == 2
-    monkeypatch.setattr(os, "replace", lambda *a, **k: (_ for _ in ()).throw(OSError("crash")))
-    with pytest.raises(OSError):
-        log.append({"iteration": np.array([[3, 4]]), "critic_loss": np.array([[0.1, 0.1]])},
-                   {"eval_iteration": np.array([[4]]), "eval_return": np.array([[-40.0]]),
-                    "env_steps": np.array([[160]])})
-    assert (tmp_path / "metrics.jsonl").read_bytes() == old
+def test_metrics_are_appended_in_place_and_a_torn_last_line_is_dropped_on_resume(tmp_path):
+    path = tmp_path / "metrics.jsonl"
+    log = MetricsLog(path, seeds=1)
+    chunk = lambda i: ({"iteration": np.array([[i, i + 1]]), "critic_loss": np.array([[0.5, 0.25]])},
+                       {"eval_iteration": np.array([[i + 1]]), "eval_return": np.array([[-50.0 + i]]),
+                        "env_steps": np.array([[40 * (i + 1)]])})
+    log.append(*chunk(1))
+    inode, first = path.stat().st_ino, path.read_bytes()
+    log.append(*chunk(3))
+    assert path.stat().st_ino == inode and path.read_bytes().startswith(first)   # appended, not rewritten
+    assert [json.loads(l)["iteration"] for l in path.read_text().splitlines()] == [1, 2, 3, 4]
+    # a crash in the middle of chunk 5's append (its checkpoint never written): a torn last line
+    with open(path, "a") as f:
+        f.write('{"critic_loss": 0.1, "iteration": 5, "se')
+    again = MetricsLog(path, seeds=1, start=4)
+    assert [json.loads(l)["iteration"] for l in path.read_text().splitlines()] == [1, 2, 3, 4]
+    assert path.read_text().endswith("\n") and sorted(again.evals) == [2, 4]
+    # resuming from chunk 1's checkpoint cuts the file back to it
+    MetricsLog(path, seeds=1, start=2)
+    assert path.read_bytes() == first
+    # a torn line anywhere but last, or a last line with its newline that does not parse, is damage
+    path.write_bytes(first + b'{"iteration": 3, "se\n')
+    with pytest.raises(ckpt.CheckpointError, match="line 3 is unreadable"):
+        MetricsLog(path, seeds=1, start=2)
 
 
 def test_checkpoint_crash_before_manifest_keeps_previous(tmp_path, monkeypatch):

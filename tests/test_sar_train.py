@@ -58,7 +58,7 @@ def test_extending_files_merge_tables_key_by_key():
     from sar; its actor_lr applies to the on-policy algorithms only where not overridden."""
     from pemjax.config import env_defaults
     disc_q = load_config("sar_discrete", "qmix")
-    assert disc_q.buffer_size == env_defaults("sar")["algo"]["qmix"]["buffer_size"] == 200_000
+    assert disc_q.offpolicy.buffer_size == env_defaults("sar")["algo"]["qmix"]["offpolicy"]["buffer_size"] == 200_000
     assert disc_q.checkpoint_every == 500
     assert disc_q.actor_lr == 5e-4 and load_config("sar_discrete", "pem_mappo").actor_lr == 4e-3
     assert load_config("sar_discrete", "happo").env_kwargs == load_config("sar", "happo").env_kwargs
@@ -153,7 +153,7 @@ def _np_actor(params, x, in_idx, act_idx, cfg):
     out = h @ p["Dense_0"]["kernel"][:, act_idx] + p["Dense_0"]["bias"][act_idx]
     if "log_std" not in p:
         return out, None
-    std = cfg.std_y_coef / (1.0 + np.exp(-p["log_std"][act_idx] / cfg.std_x_coef))
+    std = cfg.onpolicy.std_y_coef / (1.0 + np.exp(-p["log_std"][act_idx] / cfg.onpolicy.std_x_coef))
     return out, np.broadcast_to(std, out.shape)
 
 
@@ -361,7 +361,7 @@ def test_mappo_shared_path_uses_only_valid_dims(env):
     # one gradient step: the logged entropy is the pre-step one; the PEM warm start stores it
     np.testing.assert_allclose(np.asarray(met["entropy_per_agent"]), h0, rtol=1e-4)
     np.testing.assert_allclose(np.asarray(s1.h_prev), h0, rtol=1e-4)
-    np.testing.assert_allclose(float(met["pem_term"]), tr.cfg.entropy_coef * np.mean(h0), rtol=1e-4)
+    np.testing.assert_allclose(float(met["pem_term"]), tr.cfg.onpolicy.entropy_coef * np.mean(h0), rtol=1e-4)
 
     rng = np.random.default_rng(2)
     g_obs = _garbage(rng, obs, tr.actors.obs_mask)
@@ -464,8 +464,8 @@ def test_study_tiny_run(tmp_path, monkeypatch, capsys):
     --resume keeps the cell."""
     st = _study()
     real = st.config_for
-    monkeypatch.setattr(st, "config_for", lambda *a: dataclasses.replace(
-        real(*a), num_envs=2, rollout_len=8, hidden=(8,), eval_episodes=2, eval_every=1))
+    monkeypatch.setattr(st, "config_for", lambda *a: real(*a).replace(
+        num_envs=2, rollout_len=8, hidden=(8,), eval_episodes=2, eval_every=1))
     argv = ["--steps", "32", "--seeds", "2", "--envs", "sar", "--algos", "pem_happo", "--variants", "default",
             "--baseline-episodes", "4", "--out", str(tmp_path / "res"), "--runs", str(tmp_path / "runs"),
             "--no-progress"]

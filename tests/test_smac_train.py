@@ -186,7 +186,6 @@ def test_smac_table2_tiny_run_resume_and_pem_comparison(tmp_path, monkeypatch, c
     the figure, --resume keeping finished cells; the run's summary carries the win rate and every
     logged loss and PEM term is finite. (The PEM comparison is _study.pem_comparisons, tested with
     mpe_table1.)"""
-    import dataclasses
     import importlib.util
     from pathlib import Path
     path = Path(__file__).resolve().parents[1] / "experiments" / "smac_table2.py"
@@ -196,8 +195,8 @@ def test_smac_table2_tiny_run_resume_and_pem_comparison(tmp_path, monkeypatch, c
     real = t2.config_for
 
     def tiny(env, algo, steps, seeds):
-        return dataclasses.replace(real(env, algo, steps, seeds), num_envs=2, rollout_len=8, hidden=(8,),
-                                   eval_episodes=2, eval_every=1)
+        return real(env, algo, steps, seeds).replace(num_envs=2, rollout_len=8, hidden=(8,), eval_episodes=2,
+                                                     eval_every=1)
 
     monkeypatch.setattr(t2, "config_for", tiny)
     argv = ["--steps", "32", "--seeds", "2", "--envs", "terran_5v5", "--algos", "pem_happo",

@@ -59,11 +59,11 @@ def test_train_runs_deterministic_and_seeds_differ(algo, extra):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert not np.allclose(np.asarray(met["critic_loss"][0]), np.asarray(met["critic_loss"][1]))
     if algo in ("pem_happo", "pem_hatrpo"):  # each agent's PEM clock counts its own steps over the run
-        steps = n_it if algo == "pem_hatrpo" else cfg.ppo_epoch * cfg.num_minibatch * n_it
+        steps = n_it if algo == "pem_hatrpo" else cfg.onpolicy.ppo_epoch * cfg.onpolicy.num_minibatch * n_it
         np.testing.assert_array_equal(np.asarray(out["state"].pem.t), [[steps] * 3] * 2)
     if algo == "pem_hatrpo":   # some trust-region steps were accepted, each inside the region
         accepted = np.asarray(met["trpo_accepted"])
-        assert accepted.max() > 0 and np.all(np.asarray(met["trpo_kl"]) <= cfg.kl_threshold)
+        assert accepted.max() > 0 and np.all(np.asarray(met["trpo_kl"]) <= cfg.trust_region.kl_threshold)
 
 
 @pytest.mark.parametrize("argv,needle", [
@@ -124,7 +124,7 @@ def test_config_errors_are_config_errors():
     with pytest.raises(ConfigError):
         load_config("spread", "happo", {"clip": 1.5})
     cfg = load_config("reference", "mappo")
-    assert cfg.num_envs == 20 and cfg.rollout_len == 200 and cfg.ppo_epoch == 5 and cfg.hidden == (128, 128)
+    assert cfg.num_envs == 20 and cfg.onpolicy.rollout_len == 200 and cfg.onpolicy.ppo_epoch == 5 and cfg.hidden == (128, 128)
     assert load_config("spread", "pem_happo").pem.mode == "scalar"
     assert load_config("spread", "happo").pem.mode == "off"
 

@@ -111,7 +111,7 @@ def _update_inputs(continuous, algo="pem_hatrpo", b=64):
 @pytest.mark.parametrize("continuous", [True, False])
 def test_sequential_update_accepts_steps_inside_the_trust_region(continuous):
     cfg, upd, actors, params, obs, actions, logp, adv = _update_inputs(continuous)
-    assert cfg.kl_threshold == 0.005   # HARL's tuned MPE value, from the MPE config file
+    assert cfg.trust_region.kl_threshold == 0.005   # HARL's tuned MPE value, from the MPE config file
     step = jax.jit(upd.sequential)
     new, opt, pem_state, met = step(jax.random.PRNGKey(4), params, (), upd.init_pem(params), obs, actions, logp, adv)
     assert opt == () and float(met["trpo_accepted"]) == 1.0
@@ -123,7 +123,7 @@ def test_sequential_update_accepts_steps_inside_the_trust_region(continuous):
         im = jnp.asarray(actors.input_mask[i])
         old = policy.apply(take(params), x[:, i], im)
         kl = float(jnp.mean(policy.kl(*old, *policy.apply(take(new), x[:, i], im), am[i])))
-        assert 0.0 < kl < cfg.kl_threshold, (i, kl)
+        assert 0.0 < kl < cfg.trust_region.kl_threshold, (i, kl)
     # plain HATRPO (no entropy term) with no advantage has no direction: nothing is accepted and
     # every parameter stays bitwise the same
     _, upd0, _, _, _, _, _, _ = _update_inputs(continuous, "hatrpo")
@@ -135,9 +135,9 @@ def test_sequential_update_accepts_steps_inside_the_trust_region(continuous):
 
 
 def test_hatrpo_config_and_bad_input():
-    assert load_config("spread", "hatrpo").entropy_coef == 0.0          # HARL's HATRPO has no entropy bonus
+    assert load_config("spread", "hatrpo").onpolicy.entropy_coef == 0.0          # HARL's HATRPO has no entropy bonus
     assert load_config("spread", "pem_hatrpo").pem.mode == "scalar"
-    assert load_config("sar", "hatrpo").kl_threshold == 0.01            # HARL's general default
+    assert load_config("sar", "hatrpo").trust_region.kl_threshold == 0.01            # HARL's general default
     with pytest.raises(ConfigError, match="scalar objective"):
         load_config("spread", "hatrpo", {"pem": {"mode": "gradient"}})
     for key, value, needle in (("kl_threshold", 0, "> 0"), ("backtrack_coeff", 1.0, "(0, 1)"), ("ls_step", 0, ">= 1"),

@@ -77,11 +77,12 @@ class ActorUpdate:
 
     @classmethod
     def from_config(cls, cfg, actors: ActorSet, tx):
-        return cls(actors=actors, tx=tx, objective=OBJECTIVES[spec(cfg.algo).learner], clip=cfg.clip,
-                   ppo_epoch=cfg.ppo_epoch, num_minibatch=cfg.num_minibatch, entropy_coef=cfg.entropy_coef,
+        op = cfg.onpolicy
+        return cls(actors=actors, tx=tx, objective=OBJECTIVES[spec(cfg.algo).learner], clip=op.clip,
+                   ppo_epoch=op.ppo_epoch, num_minibatch=op.num_minibatch, entropy_coef=op.entropy_coef,
                    pem_mode=cfg.pem.mode, pem_roles=cfg.pem.roles, pem_beta=cfg.pem.beta,
                    pem_beta0=cfg.pem.beta0, pem_coef=cfg.pem.coef,
-                   entropy_scale=entropy_scale(cfg.entropy_measure, actors, cfg.batch_size // cfg.num_minibatch))
+                   entropy_scale=entropy_scale(op.entropy_measure, actors, cfg.batch_size // op.num_minibatch))
 
     # ---- PEM state ---------------------------------------------------------------------------
     @property

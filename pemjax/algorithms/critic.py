@@ -31,9 +31,10 @@ class CriticUpdate:
 
     @classmethod
     def from_config(cls, cfg, critic, tx):
-        return cls(critic=critic, tx=tx, epochs=cfg.critic_epoch, num_minibatch=cfg.critic_num_minibatch,
-                   clip=cfg.clip, value_clip=cfg.value_clip, use_huber=cfg.use_huber, huber_delta=cfg.huber_delta,
-                   value_norm=cfg.value_norm, value_loss_coef=cfg.value_loss_coef)
+        op = cfg.onpolicy
+        return cls(critic=critic, tx=tx, epochs=op.critic_epoch, num_minibatch=op.critic_num_minibatch,
+                   clip=op.clip, value_clip=op.value_clip, use_huber=op.use_huber, huber_delta=op.huber_delta,
+                   value_norm=op.value_norm, value_loss_coef=op.value_loss_coef)
 
     def __call__(self, key, params, opt_state, vnorm, global_state, old_values, returns):
         """``global_state [B, G]``, ``old_values [B]`` (normalised scale), ``returns [B]`` (raw)."""

@@ -15,7 +15,7 @@ One iteration, HARL's off-policy loop:
    filled part of the buffer.
 
 The team reward stored is ``cfg.reward_reduce`` over the agents' rewards (the MPE configs use the
-sum, as HARL's MPE wrapper does) times ``cfg.reward_scale`` (1 by default). The buffer is part of
+sum, as HARL's MPE wrapper does) times ``reward_scale`` (1 by default). The buffer is part of
 the checkpointed state: bitwise resume includes it, and its memory (``buffer_size`` transitions per
 run) is checked before anything runs.
 """
@@ -61,9 +61,10 @@ class OffPolicy:
         self.learner = LEARNERS[algo.learner](cfg, env, algo)
         self.guarded = self.learner.guarded
         self.steps_per_iteration = cfg.iteration_steps
-        self.groups = cfg.update_per_train * cfg.train_interval // cfg.policy_freq
-        self.buffer = fbx.make_item_buffer(max_length=cfg.buffer_size, min_length=cfg.replay_batch_size,
-                                           sample_batch_size=cfg.replay_batch_size, add_batches=True)
+        off = cfg.offpolicy
+        self.groups = off.update_per_train * off.train_interval // off.policy_freq
+        self.buffer = fbx.make_item_buffer(max_length=off.buffer_size, min_length=off.replay_batch_size,
+                                           sample_batch_size=off.replay_batch_size, add_batches=True)
         self.dynamic_avail = hasattr(env, "avail_actions")
 
     def transition_like(self):
@@ -89,7 +90,7 @@ class OffPolicy:
         """The stored ``terminated`` flag: the episode ended without a bootstrap (by termination, or
         also by truncation when ``bootstrap_truncated`` is off)."""
         end = jnp.any(term, axis=-1)
-        if not self.cfg.bootstrap_truncated:
+        if not self.cfg.offpolicy.bootstrap_truncated:
             end = jnp.logical_or(end, jnp.any(trunc, axis=-1))
         return end.astype(jnp.float32)
 
@@ -111,12 +112,12 @@ class OffPolicy:
             kw = {} if avail is None else {"avail": avail}
             random = jax.vmap(env.sample_actions)(jax.random.split(k_rand, cfg.num_envs))
             policy = learner.explore(k_act, st.learner, obs, now, **kw)
-            action = jnp.where(now < cfg.warmup_steps, random, policy)
+            action = jnp.where(now < cfg.offpolicy.warmup_steps, random, policy)
             gs = global_state(env_state)
             next_obs, env_state, reward, term, trunc, info = step_env(jax.random.split(k_env, cfg.num_envs),
                                                                        env_state, action)
             tr = {"obs": obs, "gs": gs, "action": action,
-                  "reward": team_reward(reward, cfg.reward_reduce) * cfg.reward_scale,
+                  "reward": team_reward(reward, cfg.reward_reduce) * cfg.offpolicy.reward_scale,
                   "terminated": self._ends(term, trunc),
                   "next_obs": info["final_obs"], "next_gs": info["final_global_state"]}
             if self.dynamic_avail:
@@ -125,19 +126,19 @@ class OffPolicy:
             stats = (info["episode_done"], info["episode_team_return"])
             return (env_state, next_obs, buffer), stats
 
-        xs = (jnp.arange(cfg.train_interval), jax.random.split(k_roll, cfg.train_interval))
+        xs = (jnp.arange(cfg.offpolicy.train_interval), jax.random.split(k_roll, cfg.offpolicy.train_interval))
         (env_state, obs, buffer), (done, ep_ret) = jax.lax.scan(env_step, (st.env_state, st.obs, st.buffer), xs)
 
         # updates, once warm-up is over and the buffer can fill a batch (the same for every seed of a
         # run; under vmap the branch is a select, so the skipped updates are computed and dropped)
         # HARL's order: warm-up steps first, then one train_interval of exploring steps, then updates
         env_steps = steps0 + self.steps_per_iteration
-        ready = jnp.logical_and(steps0 >= cfg.warmup_steps, self.buffer.can_sample(buffer))
+        ready = jnp.logical_and(steps0 >= cfg.offpolicy.warmup_steps, self.buffer.can_sample(buffer))
 
         def group(ls, k):
             k_sample, k_learn = jax.random.split(k)
             batches = jax.vmap(lambda kk: self.buffer.sample(buffer, kk).experience)(
-                jax.random.split(k_sample, cfg.policy_freq))
+                jax.random.split(k_sample, cfg.offpolicy.policy_freq))
             return learner.update(k_learn, ls, batches)
 
         new_ls, met = jax.lax.scan(group, st.learner, jax.random.split(k_upd, self.groups))
@@ -147,7 +148,7 @@ class OffPolicy:
         metrics = {**met, "episodes": n,
                    "train_return": jnp.where(n > 0, jnp.sum(jnp.where(done, ep_ret, 0.0)) / jnp.maximum(n, 1), jnp.nan),
                    "updating": ready.astype(jnp.float32),
-                   "buffer_fill": jnp.where(buffer.is_full, 1.0, buffer.current_index / cfg.buffer_size)}
+                   "buffer_fill": jnp.where(buffer.is_full, 1.0, buffer.current_index / cfg.offpolicy.buffer_size)}
         if isinstance(learner, QLearning):
             metrics["epsilon"] = learner.epsilon(env_steps)
         return OffPolicyState(learner=ls, buffer=buffer, env_state=env_state, obs=obs, key=key,

@@ -44,7 +44,7 @@ class TrainState:
 
 
 def optimizer(cfg: "Config", lr: float) -> optax.GradientTransformation:
-    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr, eps=cfg.adam_eps))
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr, eps=cfg.onpolicy.adam_eps))
 
 
 class OnPolicy:
@@ -56,8 +56,8 @@ class OnPolicy:
     def __init__(self, cfg: "Config", env):
         self.cfg, self.env = cfg, env
         policy = Policy(Actor(action_dim=env.action_dim, continuous=env.continuous, hidden=tuple(cfg.hidden),
-                              activation=cfg.activation, layer_norm=cfg.layer_norm, std_x_coef=cfg.std_x_coef,
-                              std_y_coef=cfg.std_y_coef), continuous=env.continuous)
+                              activation=cfg.activation, layer_norm=cfg.layer_norm, std_x_coef=cfg.onpolicy.std_x_coef,
+                              std_y_coef=cfg.onpolicy.std_y_coef), continuous=env.continuous)
         self.actors = ActorSet(policy=policy, num_agents=env.num_agents, shared=not cfg.sequential,
                                obs_mask=env.obs_mask, action_mask=env.action_mask)
         self.critic = Critic(hidden=tuple(cfg.hidden), activation=cfg.activation, layer_norm=cfg.layer_norm)
@@ -76,7 +76,7 @@ class OnPolicy:
         """Lines the runner prints at start (read from a family built with concrete values: in a
         sweep the first point's; a family built on traced hyperparameters never formats them)."""
         cfg = self.cfg
-        note = entropy_note(cfg.entropy_measure, self.actor_update.entropy_scale, cfg.entropy_coef,
+        note = entropy_note(cfg.onpolicy.entropy_measure, self.actor_update.entropy_scale, cfg.onpolicy.entropy_coef,
                             cfg.pem.mode != "off")
         return (note,) if note else ()
 
@@ -101,13 +101,13 @@ class OnPolicy:
         cfg, env = self.cfg, self.env
         key, k_roll, k_actor, k_critic = jax.random.split(ts.key, 4)
         env_state, obs, traj = rollout(env, self.actors, self.critic, ts.actor_params, ts.critic_params,
-                                       ts.env_state, ts.obs, k_roll, cfg.rollout_len, cfg.reward_reduce)
+                                       ts.env_state, ts.obs, k_roll, cfg.onpolicy.rollout_len, cfg.reward_reduce)
         t_len, n_env = traj.reward.shape
-        values = VN.denormalize(ts.vnorm, traj.value, cfg.value_norm)
+        values = VN.denormalize(ts.vnorm, traj.value, cfg.onpolicy.value_norm)
         next_values = VN.denormalize(ts.vnorm, self.critic.apply(ts.critic_params, traj.final_global_state),
-                                     cfg.value_norm)
+                                     cfg.onpolicy.value_norm)
         adv, returns = gae(values, traj.reward, next_values, traj.terminated.astype(jnp.float32),
-                           traj.truncated, cfg.gamma, cfg.gae_lambda)
+                           traj.truncated, cfg.gamma, cfg.onpolicy.gae_lambda)
 
         flat = lambda x: x.reshape((t_len * n_env,) + x.shape[2:])
         adv_f = flat(adv)

@@ -62,12 +62,13 @@ class QLearning:
         self.n, self.adim = env.num_agents, env.action_dim
         self.amask = jnp.asarray(env.action_mask)                                # [N, A] valid actions
         self.q_net = AgentMLP(PlainMLP(tuple(cfg.hidden), self.adim, cfg.activation, cfg.layer_norm), self.n,
-                              env.obs_mask, shared=cfg.share_q_params)
-        self.mixer = (QMixer(self.n, embed=cfg.mixer_embed, hyper_hidden=cfg.hypernet_hidden,
-                             init_scale=cfg.mixer_init_scale) if mix and cfg.mixer == "qmix" else None)
+                              env.obs_mask, shared=cfg.qlearning.share_q_params)
+        q = cfg.qlearning
+        self.mixer = (QMixer(self.n, embed=q.mixer_embed, hyper_hidden=q.hypernet_hidden,
+                             init_scale=q.mixer_init_scale) if mix and q.mixer == "qmix" else None)
         self.gs_dim = env.global_state_dim
         self.tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
-                              optax.adamw(cfg.actor_lr, eps=cfg.q_adam_eps, weight_decay=cfg.q_weight_decay))
+                              optax.adamw(cfg.actor_lr, eps=q.q_adam_eps, weight_decay=q.q_weight_decay))
 
     def init(self, key) -> Dict[str, Any]:
         k_q, k_m = jax.random.split(key)
@@ -75,7 +76,7 @@ class QLearning:
         if self.mixer is not None:
             params["mixer"] = self.mixer.init(k_m, jnp.zeros((self.n,)), jnp.zeros((self.gs_dim,)))
         ls = {"params": params, "target": params, "opt": self.tx.init(params)}
-        if self.cfg.target_update_every > 0:   # the updates taken, for the hard target copies
+        if self.cfg.qlearning.target_update_every > 0:   # the updates taken, for the hard target copies
             ls["updates"] = jnp.zeros((), jnp.int32)
         return ls
 
@@ -92,8 +93,8 @@ class QLearning:
 
     def epsilon(self, env_steps):
         cfg = self.cfg
-        frac = jnp.clip(env_steps / max(cfg.epsilon_anneal_steps, 1), 0.0, 1.0)
-        return cfg.epsilon_start + frac * (cfg.epsilon_finish - cfg.epsilon_start)
+        frac = jnp.clip(env_steps / max(cfg.qlearning.epsilon_anneal_steps, 1), 0.0, 1.0)
+        return cfg.qlearning.epsilon_start + frac * (cfg.qlearning.epsilon_finish - cfg.qlearning.epsilon_start)
 
     def explore(self, key, ls, obs, env_steps, avail=None):
         k_eps, k_rand = jax.random.split(key)
@@ -124,7 +125,7 @@ class QLearning:
         target_next = self.q_net.apply_all(target["q"], batch["next_obs"])
         a_next = jnp.argmax(D.masked_logits(online_next, legal), axis=-1)
         q_next = self._chosen(target_next, a_next)                                                # [B, N]
-        beta = cfg.target_softmax_beta
+        beta = cfg.qlearning.target_softmax_beta
         if isinstance(beta, jax.Array) or beta > 0:   # traced in a sweep: a select
             w = jax.nn.softmax(jnp.where(legal, beta * online_next, -jnp.inf), axis=-1)
             soft = jnp.sum(jnp.where(legal, w * target_next, 0.0), axis=-1)
@@ -140,7 +141,7 @@ class QLearning:
         def loss(params):
             q_i = self._chosen(self.q_net.apply_all(params["q"], batch["obs"]), batch["action"])   # [B, N]
             q = self.mixed(params.get("mixer"), q_i, batch["gs"]) if self.mix else q_i
-            return jnp.mean(td_loss(q - y, cfg.td_huber_delta)), (q_i, q)
+            return jnp.mean(td_loss(q - y, cfg.qlearning.td_huber_delta)), (q_i, q)
 
         (l, (q_i, q)), g = jax.value_and_grad(loss, has_aux=True)(ls["params"])
         updates, opt = self.tx.update(g, ls["opt"], ls["params"])
@@ -152,13 +153,13 @@ class QLearning:
             _, pull = jax.vjp(lambda qq: self.mixed(ls["params"].get("mixer"), qq, batch["gs"]), q_i)
             met.update(q_tot=jnp.mean(q), mixer_gain=jnp.mean(pull(jnp.ones_like(q))[0]))
         new = {"params": params, "opt": opt}
-        if cfg.target_update_every > 0:
+        if cfg.qlearning.target_update_every > 0:
             count = ls["updates"] + 1
-            copy = count % cfg.target_update_every == 0
+            copy = count % cfg.qlearning.target_update_every == 0
             new["target"] = jax.tree_util.tree_map(lambda t, o: jnp.where(copy, o, t), target, params)
             new["updates"] = count
         else:
-            new["target"] = polyak(target, params, cfg.polyak)
+            new["target"] = polyak(target, params, cfg.offpolicy.polyak)
         return new, met
 
     def export(self, ls) -> Dict[str, Any]:

@@ -37,13 +37,13 @@ class SAC(ContinuousActorCritic):
         super().__init__(cfg, env, heads=2)                                     # mean and log std
         self.target_entropy = -jnp.sum(self.amask, axis=1)                      # [N]: -|A_i|
         self.actor_tx, self.critic_tx = optax.adam(cfg.actor_lr), optax.adam(cfg.critic_lr)
-        self.alpha_tx = optax.adam(cfg.alpha_lr)
+        self.alpha_tx = optax.adam(cfg.sac.alpha_lr)
 
     def init(self, key) -> Dict[str, Any]:
         k_a, k_c = jax.random.split(key)
         actor = self.actor.init(k_a)
         critic = self.init_critics(k_c)
-        log_alpha = jnp.full((self.n,), math.log(self.cfg.alpha))
+        log_alpha = jnp.full((self.n,), math.log(self.cfg.sac.alpha))
         return {"actor": actor, "critic": critic, "target_critic": critic, "log_alpha": log_alpha,
                 "actor_opt": jax.vmap(self.actor_tx.init)(actor), "critic_opt": self.critic_tx.init(critic),
                 "alpha_opt": self.alpha_tx.init(log_alpha)}
@@ -112,10 +112,10 @@ class SAC(ContinuousActorCritic):
 
         al_loss, g = jax.value_and_grad(alpha_loss)(ls["log_alpha"])
         upd, al_opt = self.alpha_tx.update(g, ls["alpha_opt"], ls["log_alpha"])
-        log_alpha = optax.apply_updates(ls["log_alpha"], upd) if cfg.auto_alpha else ls["log_alpha"]
+        log_alpha = optax.apply_updates(ls["log_alpha"], upd) if cfg.sac.auto_alpha else ls["log_alpha"]
         ls = {**ls, "actor": actor, "critic": critic, "actor_opt": a_opt, "critic_opt": c_opt,
               "log_alpha": log_alpha, "alpha_opt": al_opt,
-              "target_critic": polyak(ls["target_critic"], critic, cfg.polyak)}
+              "target_critic": polyak(ls["target_critic"], critic, cfg.offpolicy.polyak)}
         return ls, {"critic_loss": c_loss, "actor_loss": jnp.mean(a_losses), "alpha_loss": al_loss,
                     "alpha": jnp.mean(jnp.exp(log_alpha)), "entropy": -jnp.mean(lps)}
 

@@ -57,7 +57,7 @@ class TD3(ContinuousActorCritic):
 
     def explore(self, key, ls, obs, env_steps):
         a = self.act(ls["actor"], obs)
-        a = a + self.cfg.expl_noise * self.scale * jax.random.normal(key, a.shape)
+        a = a + self.cfg.td3.expl_noise * self.scale * jax.random.normal(key, a.shape)
         return jnp.clip(a, self.low, self.high) * self.amask
 
     # ---- learning --------------------------------------------------------------------------------
@@ -67,8 +67,8 @@ class TD3(ContinuousActorCritic):
         the sum clipped to the box."""
         cfg = self.cfg
         a_next = self.act(target_actor, next_obs)
-        noise = jnp.clip(cfg.policy_noise * self.scale * jax.random.normal(key, a_next.shape),
-                         -cfg.noise_clip * self.scale, cfg.noise_clip * self.scale)
+        noise = jnp.clip(cfg.td3.policy_noise * self.scale * jax.random.normal(key, a_next.shape),
+                         -cfg.td3.noise_clip * self.scale, cfg.td3.noise_clip * self.scale)
         return jnp.clip(a_next + noise, self.low, self.high) * self.amask
 
     def _critic_step(self, ls, batch, key):
@@ -109,7 +109,7 @@ class TD3(ContinuousActorCritic):
                 lambda i, o: self._agent_step(ls["actor"], o, i, critic_one, batch, batch["action"]),
                 in_axes=(0, 0))(jnp.arange(self.n), ls["actor_opt"])
             return {**ls, "actor": new, "actor_opt": opt}, jnp.mean(losses)
-        order = jnp.arange(self.n) if self.cfg.fixed_order else jax.random.permutation(key, self.n)
+        order = jnp.arange(self.n) if self.cfg.td3.fixed_order else jax.random.permutation(key, self.n)
         actions = jax.lax.stop_gradient(self.act(ls["actor"], batch["obs"]))
 
         def body(carry, agent):   # HATD3: each agent sees the already updated agents' new actions
@@ -124,9 +124,9 @@ class TD3(ContinuousActorCritic):
 
     def update(self, key, ls, batches):
         """One update group on ``batches`` (``[policy_freq, B, ...]``)."""
-        keys = jax.random.split(key, self.cfg.policy_freq + 1)
+        keys = jax.random.split(key, self.cfg.offpolicy.policy_freq + 1)
 
-        tau = self.cfg.polyak
+        tau = self.cfg.offpolicy.polyak
 
         def critic_body(ls, xs):   # HARL: the critic's target follows after every critic step
             batch, k = xs

@@ -153,11 +153,12 @@ class TrustRegionUpdate:
 
     @classmethod
     def from_config(cls, cfg, actors: ActorSet):
-        return cls(actors=actors, kl_threshold=cfg.kl_threshold, ls_step=cfg.ls_step,
-                   backtrack_coeff=cfg.backtrack_coeff, accept_ratio=cfg.accept_ratio, cg_iters=cfg.cg_iters,
-                   cg_damping=cfg.cg_damping, cg_residual_tol=cfg.cg_residual_tol, entropy_coef=cfg.entropy_coef,
+        tr = cfg.trust_region
+        return cls(actors=actors, kl_threshold=tr.kl_threshold, ls_step=tr.ls_step,
+                   backtrack_coeff=tr.backtrack_coeff, accept_ratio=tr.accept_ratio, cg_iters=tr.cg_iters,
+                   cg_damping=tr.cg_damping, cg_residual_tol=tr.cg_residual_tol, entropy_coef=cfg.onpolicy.entropy_coef,
                    pem_mode=cfg.pem.mode, pem_roles=cfg.pem.roles, pem_beta=cfg.pem.beta, pem_coef=cfg.pem.coef,
-                   entropy_scale=entropy_scale(cfg.entropy_measure, actors, cfg.batch_size))
+                   entropy_scale=entropy_scale(cfg.onpolicy.entropy_measure, actors, cfg.batch_size))
 
     def init_pem(self, actor_params):
         return P.pem_init((self.actors.num_agents,))

@@ -132,7 +132,7 @@ def _resume_config(args, flat: dict):
     """The saved config of ``--resume RUN_DIR``; every explicitly given option must agree with it."""
     import json
 
-    from pemjax.config import apply_overrides, config_from_dict
+    from pemjax.config import SECTION_OF, apply_overrides, config_from_dict
 
     run = Path(args.resume)
     if not (run / "config.json").is_file():
@@ -151,7 +151,10 @@ def _resume_config(args, flat: dict):
     have = saved.to_dict()
     for key in flat:
         a, b = have, wanted
-        for part in key.split("."):
+        path = key.split(".")
+        if path[0] in SECTION_OF:          # a flat family key: its section's entry
+            path = [SECTION_OF[path[0]], *path]
+        for part in path:
             a, b = (a or {}).get(part), (b or {}).get(part)
         if a != b:
             raise ConfigError(f"resume: {key}={b!r} differs from the run's {key}={a!r} ({run / 'config.json'}); "

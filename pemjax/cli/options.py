@@ -45,20 +45,31 @@ def _default(f) -> str:
     return f"`{value!r}`" if not isinstance(value, (dict, list)) or value else f"`{value}`"
 
 
-def reference() -> str:
-    """The Markdown table of every key (``pem.*`` keys under their prefix)."""
-    from pemjax.config import Config, PEMConfig
+def _rows(cls, prefix: str, skip=()) -> List[str]:
+    docs = field_docs(cls)
+    rows = []
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        typ = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+        doc = docs.get(f.name, "").replace("|", "\\|")
+        rows.append(f"| `{prefix}{f.name}` | `{typ}` | {_default(f)} | {doc} |")
+    return rows
 
-    rows = ["| key | type | default | meaning |", "|---|---|---|---|"]
-    for cls, prefix in ((Config, ""), (PEMConfig, "pem.")):
-        docs = field_docs(cls)
-        for f in dataclasses.fields(cls):
-            if f.name == "pem":
-                continue
-            typ = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
-            doc = docs.get(f.name, "").replace("|", "\\|")
-            rows.append(f"| `{prefix}{f.name}` | `{typ}` | {_default(f)} | {doc} |")
-    return "\n".join(rows)
+
+def reference() -> str:
+    """The Markdown tables of every key: the common keys, then each family section's (keys written
+    flat, as ``--set`` and the env files take them; ``<section>.<key>`` works too), then ``pem.*``."""
+    from pemjax.config import SECTIONS, Config, PEMConfig
+
+    head = ["| key | type | default | meaning |", "|---|---|---|---|"]
+    out = ["Common keys (every algorithm):", "", *head, *_rows(Config, "", skip=(*SECTIONS, "pem"))]
+    for name, cls in SECTIONS.items():
+        doc = " ".join((cls.__doc__ or "").split())
+        out += ["", f"Section `{name}` (also written `{name}.KEY` or under `[{name}]` in a file): {doc}", "",
+                *head, *_rows(cls, "")]
+    out += ["", "PEM (`pem.*`, or `[pem]` in a file):", "", *head, *_rows(PEMConfig, "pem.")]
+    return "\n".join(out)
 
 
 def block() -> str:
