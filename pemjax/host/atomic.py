@@ -2,13 +2,14 @@
 
 A writer fills a temporary file next to the target, flushes it to disk and renames it over the
 target (``os.replace`` is atomic on POSIX), so a crash at any moment leaves the old file or the
-new one, never a torn one.
+new one, never a torn one. The one exception is ``append_lines``, for the run's ``metrics.jsonl``:
+rewriting a file that grows every chunk would cost its whole size each time, so its lines are
+appended in place and a torn last line is the reader's to drop.
 """
 from __future__ import annotations
 
 import json
 import os
-import shutil
 from pathlib import Path
 from typing import Any, Callable, Iterable, Optional
 
@@ -28,16 +29,14 @@ def atomic_write(path, data: bytes | str) -> None:
     os.replace(tmp, path)
 
 
-def atomic_append(path, lines: Iterable[str]) -> None:
-    """Append ``lines`` to ``path`` atomically: copy, append to the copy, rename it over ``path``."""
-    path = Path(path)
-    tmp = _tmp_for(path)
-    shutil.copyfile(path, tmp)
-    with open(tmp, "a") as f:
-        f.writelines(lines)
+def append_lines(path, lines: Iterable[str]) -> None:
+    """Append ``lines`` (each ending in a newline) to ``path`` in place, in one write, flushed to disk.
+    Not atomic: a crash in the middle can leave a torn last line, without its newline, which the
+    reader must drop (``MetricsLog`` does: it is a line of a chunk after the newest checkpoint)."""
+    with open(path, "a") as f:
+        f.write("".join(lines))
         f.flush()
         os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def write_json(path, obj: Any, *, indent: Optional[int] = 2, sort_keys: bool = False,

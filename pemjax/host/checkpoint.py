@@ -1,15 +1,18 @@
-"""Checkpoints of a whole run (the stacked ``TrainState`` of every seed), written with orbax.
+"""Checkpoints of a whole run (the stacked ``TrainState`` of every seed), kept by orbax's
+``CheckpointManager``.
 
 Layout under ``RUN_DIR/checkpoints/``::
 
-    <iteration>/                  orbax composite checkpoint: state/ (TrainState), meta/ (JSON)
+    <iteration>/                  orbax's step directory: state/ (TrainState), meta/ (JSON)
     <iteration>.manifest.json     sha256 of every file of <iteration>/, written last
 
-orbax writes each checkpoint into a temporary directory and renames it when complete; the manifest
-is written after that (write-then-rename too), so a checkpoint *counts* only once its manifest
-exists: a crash at any moment leaves the previous checkpoint as the newest valid one. On restore
-the manifest is checked first, so a truncated or altered file is a one-line ``CheckpointError``
-naming the file, never a stack trace or silently wrong numbers.
+orbax's manager writes each step into a temporary directory and renames it when complete (every
+process's shards, synchronised across the processes of a distributed run), keeps the newest
+``KEEP`` steps and lists them. What orbax does not do is check the files it reads back: the
+manifest, written after the step (write-then-rename too), does. A checkpoint *counts* only once
+its manifest exists, so a crash at any moment leaves the previous checkpoint as the newest valid
+one; on restore the manifest is checked first, so a truncated or altered file is a one-line
+``CheckpointError`` naming the file, never a stack trace or silently wrong numbers.
 """
 from __future__ import annotations
 
@@ -47,17 +50,23 @@ def _hash_tree(root: Path) -> Dict[str, str]:
     return {str(p.relative_to(root)): _sha256(p) for p in sorted(root.rglob("*")) if p.is_file()}
 
 
+def _manager(ckpt_dir: Path, create: bool = False):
+    """orbax's manager of ``ckpt_dir``: synchronous saves, the newest ``KEEP`` steps kept, two items
+    per step (``state``, ``meta``); ``create`` makes the directory (for a save)."""
+    import orbax.checkpoint as ocp
+
+    options = ocp.CheckpointManagerOptions(max_to_keep=KEEP, create=create, enable_async_checkpointing=False)
+    return ocp.CheckpointManager(Path(ckpt_dir).absolute(), options=options, item_names=("state", "meta"))
+
+
 def valid_iterations(ckpt_dir: Path) -> List[int]:
-    """Iterations that have a complete checkpoint (directory + manifest), ascending."""
+    """Iterations that have a complete checkpoint (a step orbax finished + its manifest), ascending."""
     ckpt_dir = Path(ckpt_dir)
     if not ckpt_dir.is_dir():
         return []
-    its = []
-    for m in ckpt_dir.glob("*.manifest.json"):
-        stem = m.name.removesuffix(".manifest.json")
-        if stem.isdigit() and (ckpt_dir / stem).is_dir():
-            its.append(int(stem))
-    return sorted(its)
+    with _manager(ckpt_dir) as manager:
+        steps = manager.all_steps()
+    return sorted(int(s) for s in steps if _manifest_path(ckpt_dir, s).is_file())
 
 
 def latest(ckpt_dir: Path) -> Optional[int]:
@@ -66,12 +75,14 @@ def latest(ckpt_dir: Path) -> Optional[int]:
 
 
 def save(ckpt_dir: Path, iteration: int, state: Any, meta: Dict[str, Any]) -> Path:
-    """Save ``state`` (any pytree of arrays) and JSON ``meta`` as checkpoint ``iteration``; then
-    write its manifest and prune to the newest ``KEEP``. Returns the checkpoint directory.
+    """Save ``state`` (any pytree of arrays) and JSON ``meta`` as checkpoint ``iteration`` (orbax's
+    manager keeps the newest ``KEEP`` steps), then write its manifest. Returns the checkpoint
+    directory.
 
     In a distributed run every process calls this with the same arguments: orbax writes each
-    process's shards; process 0 alone cleans up, writes the manifest (once all processes are done)
-    and prunes, and every process returns only after the manifest exists."""
+    process's shards; process 0 alone removes a leftover, writes the manifest (once all processes
+    are done) and drops the manifests of pruned steps, and every process returns only after the
+    manifest exists."""
     import orbax.checkpoint as ocp
 
     from pemjax.host import distributed as dist
@@ -85,17 +96,20 @@ def save(ckpt_dir: Path, iteration: int, state: Any, meta: Dict[str, Any]) -> Pa
             _manifest_path(ckpt_dir, iteration).unlink(missing_ok=True)
             shutil.rmtree(path)
     dist.barrier(f"checkpoint {iteration}: ready")
-    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
-        ckptr.save(path, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
-                                                 meta=ocp.args.JsonSave({**meta, "iteration": int(iteration)})))
+    with _manager(ckpt_dir, create=True) as manager:   # it lists the steps now on disk, the leftover gone
+        manager.save(int(iteration), force=True,
+                     args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                             meta=ocp.args.JsonSave({**meta, "iteration": int(iteration)})))
+        kept = {int(s) for s in manager.all_steps()}
     dist.barrier(f"checkpoint {iteration}: written")
     if main:
         write_json(_manifest_path(ckpt_dir, iteration),
                    {"format": MANIFEST_FORMAT, "iteration": int(iteration), "processes": dist.processes(),
                     "files": _hash_tree(path)}, indent=1, sort_keys=True)
-        for old in valid_iterations(ckpt_dir)[:-KEEP]:
-            _manifest_path(ckpt_dir, old).unlink(missing_ok=True)
-            shutil.rmtree(ckpt_dir / str(old), ignore_errors=True)
+        for m in ckpt_dir.glob("*.manifest.json"):   # the manifests of the steps orbax pruned
+            stem = m.name.removesuffix(".manifest.json")
+            if stem.isdigit() and int(stem) not in kept:
+                m.unlink(missing_ok=True)
     dist.barrier(f"checkpoint {iteration}: manifest")
     return path
 
@@ -144,9 +158,9 @@ def restore(ckpt_dir: Path, iteration: int, target: Any) -> Tuple[Any, Dict[str,
     verify(ckpt_dir, iteration)
     path = ckpt_dir / str(iteration)
     try:
-        with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
-            out = ckptr.restore(path, args=ocp.args.Composite(state=ocp.args.StandardRestore(target),
-                                                              meta=ocp.args.JsonRestore()))
+        with _manager(ckpt_dir) as manager:
+            out = manager.restore(int(iteration), args=ocp.args.Composite(state=ocp.args.StandardRestore(target),
+                                                                          meta=ocp.args.JsonRestore()))
     except Exception as e:  # orbax/tensorstore raise many types; all mean "this is not our state"
         first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
         raise CheckpointError(f"checkpoint {path} does not match this run's state ({first}); "

@@ -9,7 +9,7 @@ from typing import Any, Dict, Optional
 
 import numpy as np
 
-from pemjax.host.atomic import atomic_append, atomic_write
+from pemjax.host.atomic import append_lines, atomic_write
 from pemjax.host.checkpoint import CheckpointError
 
 
@@ -37,11 +37,12 @@ class MetricsLog:
 
     One line per (iteration, run); a run is a seed (``"seed"``) and, in a sweep (``points`` > 1),
     a sweep point (``"point"``, the index into the config's ``sweep_points()``); run r is point
-    r // seeds, seed r % seeds. Rewritten atomically after every chunk (copy + append + rename), so
-    a crash leaves the previous or the new file, never a torn one. On resume (``start`` > 0) it is
-    cut back to the checkpoint's iteration (a crash after a chunk's metrics but before its
-    checkpoint) after checking that every (iteration, run) up to it is there exactly once; a
-    damaged file is a ``CheckpointError``. ``write=False`` (the other processes of a distributed
+    r // seeds, seed r % seeds. Each chunk's lines are appended in one write after the chunk (and
+    before its checkpoint); a crash in that write leaves a torn last line without its newline. On
+    resume (``start`` > 0) the file is cut back to the checkpoint's iteration (dropping the lines of
+    a chunk whose checkpoint was never written, a torn last line among them; rewritten atomically,
+    once) after checking that every (iteration, run) up to it is there exactly once; any other
+    damage is a ``CheckpointError``. ``write=False`` (the other processes of a distributed
     run) reads the file but never changes it."""
 
     def __init__(self, path: Optional[Path], seeds: int, start: int = 0, points: int = 1, write: bool = True):
@@ -56,11 +57,15 @@ class MetricsLog:
                 atomic_write(path, "")
             return
         kept, seen = [], set()
-        for n, line in enumerate(path.read_text().splitlines(), 1):
+        text = path.read_text()
+        lines = text.splitlines()
+        for n, line in enumerate(lines, 1):
             try:
                 row = json.loads(line)
                 key = (int(row["iteration"]), int(row.get("point", 0)) * seeds + int(row["seed"]))
             except (ValueError, KeyError, TypeError):
+                if n == len(lines) and not text.endswith("\n"):
+                    break   # a torn last line: the append of a chunk after the checkpoint was cut short
                 raise CheckpointError(f"{path} line {n} is unreadable; the run directory is damaged") from None
             if key[0] > start:
                 continue   # written after the checkpoint we resume from: that chunk runs again
@@ -77,7 +82,7 @@ class MetricsLog:
             raise CheckpointError(f"{path} does not hold every (iteration, seed) up to the checkpoint's iteration "
                                   f"{start} (first missing or extra: iteration {it} {self.describe(run)}); "
                                   f"the run directory is damaged")
-        if self.write:
+        if self.write and len(kept) != len(lines):
             atomic_write(path, "".join(line + "\n" for line in kept))
 
     def describe(self, run: int) -> str:
@@ -104,7 +109,7 @@ class MetricsLog:
                     row["point"] = point
                 lines.append(json.dumps(row, sort_keys=True) + "\n")
         if self.write:
-            atomic_append(self.path, lines)
+            append_lines(self.path, lines)
 
     @property
     def last_eval_return(self) -> Optional[float]:
