@@ -35,17 +35,23 @@ def production_env(env=None) -> dict:
     return env
 
 
-# The CLI with a host-loop event that SIGKILLs the process at "<event>:<chunk>" (argv[1], or "" for
-# none): "metrics" = after the chunk's metrics are written, before its checkpoint; "checkpoint" =
-# right after its checkpoint. Faults come in through run_training's ``events``, never a test switch.
+# The CLI with a host-loop observer that SIGKILLs the process at "<event>:<chunk>" (argv[1], or ""
+# for none): "metrics" = after the chunk's metrics are written, before its checkpoint; "checkpoint" =
+# right after its checkpoint. Faults come in through run_training's ``observers``, never a test switch.
 KILLABLE_CLI = r"""
 import os, signal, sys
 from pemjax.cli import main
+from pemjax.host.observers import Observer
 at = sys.argv[1]
-def kill(event, chunk):
-    if f"{event}:{chunk}" == at:
-        os.kill(os.getpid(), signal.SIGKILL)
-sys.exit(main(sys.argv[2:], events=[kill]))
+class Kill(Observer):
+    def chunk(self, c, met, ev):
+        self.at("metrics", c)
+    def checkpoint(self, c):
+        self.at("checkpoint", c)
+    def at(self, event, c):
+        if f"{event}:{c}" == at:
+            os.kill(os.getpid(), signal.SIGKILL)
+sys.exit(main(sys.argv[2:], observers=[Kill()]))
 """
 
 

@@ -7,7 +7,6 @@ entropy_noise.
 Marked slow (several compiles, or brax): bench_sweep, profile_train, mamujoco_study;
 bench_brax_backends and mamujoco_baselines need the [brax] extra and have only their argument
 checks here."""
-import dataclasses
 import importlib.util
 import json
 from pathlib import Path
@@ -300,14 +299,16 @@ def test_a_study_cell_cut_short_resumes_its_run_from_the_checkpoint(tmp_path):
                                           "eval_every": 1, "eval_episodes": 2, "checkpoint_every": 1})
     runs = tmp_path / "runs"
 
-    def stop(event, chunk):
-        if event == "checkpoint":
+    from pemjax.host.observers import Observer
+
+    class Stop(Observer):
+        def checkpoint(self, c):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        run_training(cfg, out_root=runs, progress=False, plot=False, events=[stop])
+        run_training(cfg, out_root=runs, progress=False, plot=False, observers=[Stop()])
     (cut,) = list(runs.iterdir())
-    assert study.unfinished_run(dataclasses.replace(cfg, seed=1), runs) is None      # another config
+    assert study.unfinished_run(cfg.replace(seed=1), runs) is None      # another config
     assert study.unfinished_run(cfg, runs) == cut
     row = study.train_row(cfg, runs, False, "eval_return")
     assert Path(row["run_dir"]) == cut and row["resumed_from_iteration"] == 1 and list(runs.iterdir()) == [cut]

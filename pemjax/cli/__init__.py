@@ -195,15 +195,15 @@ def _train(args, **run_kwargs) -> int:
     from pemjax.host.runner import NonFiniteError, run_training
     for name in args.loggers if is_main() else ():   # a missing extra: one line before anything is built
         L.check_available(name)
-    makers = []
+    boards = []
     if "tensorboard" in args.loggers:
-        makers.append(L.TensorBoardLogger)
+        boards.append(L.Dashboard(L.TensorBoardLogger))
     if "wandb" in args.loggers:
-        makers.append(lambda run_dir, cfg, start: L.WandbLogger(run_dir, cfg, project=args.wandb_project,
-                                                                entity=args.wandb_entity, name=args.wandb_name,
-                                                                mode=args.wandb_mode))
-    if makers:
-        run_kwargs = {**run_kwargs, "loggers": [*run_kwargs.get("loggers", ()), *makers]}
+        boards.append(L.Dashboard(lambda run_dir, cfg, start: L.WandbLogger(
+            run_dir, cfg, project=args.wandb_project, entity=args.wandb_entity, name=args.wandb_name,
+            mode=args.wandb_mode)))
+    if boards:
+        run_kwargs = {**run_kwargs, "observers": [*boards, *run_kwargs.get("observers", ())]}
     try:
         res = run_training(cfg, out_root=Path(args.out), progress=not args.no_progress, plot=not args.no_plot,
                            resume=Path(args.resume) if args.resume else None, **run_kwargs)
@@ -242,7 +242,7 @@ def _train(args, **run_kwargs) -> int:
 
 
 def main(argv=None, **run_kwargs) -> int:
-    """``run_kwargs`` (``events``, ``wrap_step``) go to ``pemjax.host.runner.run_training`` for
+    """``run_kwargs`` (``observers``, ``wrap_step``) go to ``pemjax.host.runner.run_training`` for
     ``train``: the extension points a program that drives the CLI can hook into."""
     args = build_parser().parse_args(argv)
     if args.command == "train" and args.distributed:

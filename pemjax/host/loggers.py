@@ -1,5 +1,6 @@
 """Optional dashboards for a training run, fed by the host loop after every chunk (the same
-numbers as ``metrics.jsonl``): TensorBoard event files and Weights & Biases.
+numbers as ``metrics.jsonl``): TensorBoard event files and Weights & Biases. Each goes into
+``run_training(observers=[Dashboard(TensorBoardLogger)])`` as an observer.
 
 - ``tensorboard`` (extra ``[tensorboard]``, written with tensorboardX): one TensorBoard run per
   training run under ``RUN_DIR/tensorboard/<seed_s | point_p_seed_s>/``, so the seeds overlay as
@@ -20,6 +21,7 @@ from typing import Any, Dict, Optional
 import numpy as np
 
 from pemjax.config import Config, ConfigError
+from pemjax.host.observers import Observer, RunInfo
 
 LOGGERS = ("tensorboard", "wandb")
 _MODULE = {"tensorboard": "tensorboardX", "wandb": "wandb"}
@@ -32,6 +34,27 @@ def check_available(name: str) -> None:
     if importlib.util.find_spec(_MODULE[name]) is None:
         raise ConfigError(f"--log {name} needs the [{name}] extra, which is not installed: "
                           f"pip install -e '.[{name}]'")
+
+
+class Dashboard(Observer):
+    """A dashboard as an observer: ``make(run_dir, cfg, start_env_steps)`` (``TensorBoardLogger``,
+    ``WandbLogger`` or any class with ``log_chunk(met, ev)`` and ``close()``) is built when the run
+    starts, in process 0 of a run that has a run directory, and fed every chunk's metrics."""
+
+    def __init__(self, make):
+        self.make, self.board = make, None
+
+    def start(self, run: RunInfo) -> None:
+        if run.main and run.run_dir is not None:
+            self.board = self.make(run.run_dir, run.cfg, run.start_env_steps)
+
+    def chunk(self, c, met, ev) -> None:
+        if self.board is not None:
+            self.board.log_chunk(met, ev)
+
+    def close(self) -> None:
+        if self.board is not None:
+            self.board.close()
 
 
 def _rows(met: Dict[str, np.ndarray], ev: Dict[str, np.ndarray], run: int):

@@ -17,116 +17,33 @@ import jax
 import numpy as np
 
 from pemjax.host import checkpoint as ckpt
-from pemjax.host import guard, report, rundir
+from pemjax.host import report, rundir
 from pemjax.config import Config
 from pemjax.host.devices import check_memory, run_ids, run_sharding, seed_keys
 from pemjax.host.distributed import Host
 from pemjax.host.guard import NonFiniteError
 from pemjax.host.metrics_log import MetricsLog
+from pemjax.host.observers import MetricsFile, NanGuard, Observer, ProgressBar, RunInfo
 from pemjax.host.progress import Progress
 from pemjax.host.rundir import new_run_dir
 from pemjax.train import CompiledChunks, Engine, Step, chunk_plan
 
-__all__ = ["NonFiniteError", "new_run_dir", "run_training"]
-
-#: ``event(name, chunk)`` with name "metrics" (the chunk's metrics are in metrics.jsonl) or
-#: "checkpoint" (its checkpoint is saved); chunks count from 1 in each process
-Event = Callable[[str, int], None]
-
-
-class Observer:
-    """Looks at every chunk: ``chunk(c, met, ev)`` once its metrics are on the host (``[runs, ...]``
-    numpy), in the order the observers are listed (the guard first: a bad chunk stops the run
-    before anything of it is written), ``checkpoint(c)`` once its checkpoint is saved, ``close()``
-    at the end, whatever happened."""
-
-    def chunk(self, c: int, met: Dict[str, np.ndarray], ev: Dict[str, np.ndarray]) -> None:
-        pass
-
-    def checkpoint(self, c: int) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
-class _Guard(Observer):
-    def __init__(self, guarded, ckpt_dir, checkpointing, describe):
-        self.guarded, self.ckpt_dir, self.checkpointing, self.describe = guarded, ckpt_dir, checkpointing, describe
-
-    def chunk(self, c, met, ev):
-        guard.check(met, self.guarded, ckpt.latest(self.ckpt_dir) if self.checkpointing else None, self.ckpt_dir,
-                    self.describe)
-
-
-class _Log(Observer):
-    """``metrics.jsonl`` (process 0 writes it) and every chunk's metrics kept for the result."""
-
-    def __init__(self, log: MetricsLog):
-        self.log, self.chunks = log, []
-
-    def chunk(self, c, met, ev):
-        self.log.append(met, ev)
-        self.chunks.append(met)
-
-
-class _Dashboard(Observer):
-    def __init__(self, dashboard):
-        self.dashboard = dashboard
-
-    def chunk(self, c, met, ev):
-        self.dashboard.log_chunk(met, ev)
-
-    def close(self):
-        self.dashboard.close()
-
-
-class _Bar(Observer):
-    """The progress bar: fed per iteration by the chunks' device callbacks, or per chunk from the
-    gathered metrics in a distributed run (whose chunks carry no callback)."""
-
-    def __init__(self, bar: Progress, log: MetricsLog, per_chunk: bool):
-        self.bar, self.log, self.per_chunk = bar, log, per_chunk
-        bar.last_eval = log.last_eval_return
-
-    def chunk(self, c, met, ev):
-        self.bar.last_eval = self.log.last_eval_return
-        if self.per_chunk:
-            self.bar.chunk(met)
-
-    def close(self):
-        self.bar.close()
-
-
-class _Events(Observer):
-    """The caller's ``events`` (``Event``): "metrics" after a chunk's metrics, "checkpoint" after its
-    checkpoint (the reliability tests' SIGKILLs come in here)."""
-
-    def __init__(self, events: Sequence[Event]):
-        self.events = events
-
-    def chunk(self, c, met, ev):
-        for event in self.events:
-            event("metrics", c)
-
-    def checkpoint(self, c):
-        for event in self.events:
-            event("checkpoint", c)
+__all__ = ["NonFiniteError", "Observer", "RunInfo", "new_run_dir", "run_training"]
 
 
 def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress: bool = True,
-                 plot: bool = True, resume: Optional[Path] = None, events: Sequence[Event] = (),
+                 plot: bool = True, resume: Optional[Path] = None, observers: Sequence[Observer] = (),
                  wrap_step: Optional[Callable[[Step], Step]] = None,
-                 family: Optional[Callable] = None, loggers: Sequence[Callable] = ()) -> Dict[str, Any]:
+                 family: Optional[Callable] = None) -> Dict[str, Any]:
     """Train all runs (``cfg.seeds`` seeds x the sweep points) at once, chunk by chunk
     (``cfg.chunk_iterations``), writing the run directory (under ``out_root``, or ``resume``) and a
     checkpoint after every chunk.
 
     ``resume``: an existing run directory to continue from its newest valid checkpoint (``cfg``
-    must be that run's config; the CLI checks). ``events``: functions called after each chunk's
-    metrics are written and after its checkpoint is saved (see ``Event``). ``wrap_step`` and
-    ``family``: passed to ``Engine``. ``loggers``: factories ``make(run_dir, cfg, start_env_steps)``
-    of dashboards (``pemjax.host.loggers``) fed every chunk's metrics after ``metrics.jsonl``. Raises
+    must be that run's config; the CLI checks). ``observers``: ``Observer``s told of every chunk
+    after the run's own (dashboards: ``pemjax.host.loggers.Dashboard``). ``wrap_step`` and
+    ``family``: passed to ``Engine`` (``wrap_step`` changes the compiled step itself: the tests'
+    NaN injection). Raises
     ``NonFiniteError`` when a loss, gradient or parameter stops being finite (nothing of that chunk
     is saved) and ``CheckpointError`` for a damaged run directory.
 
@@ -149,14 +66,14 @@ def run_training(cfg: Config, out_root: Optional[Path] = Path("runs"), progress:
     keys, ids, steps = seed_keys(cfg), run_ids(cfg), engine.algo.steps_per_iteration
     state, meta = rundir.restore(chunks, ckpt_dir, start, keys, run_sharding(cfg)) if start else (chunks.init(keys), {})
     log = _metrics_log(run_dir, cfg, start, host)
-    logged = _Log(log)
-    observers = [_Guard(engine.algo.guarded, ckpt_dir, checkpointing, log.describe), logged]
-    if run_dir and host.main:
-        observers += [_Dashboard(make(run_dir, cfg, start * steps)) for make in loggers]
+    logged = MetricsFile(log)
+    observers = [NanGuard(engine.algo.guarded, ckpt_dir, checkpointing, log.describe), logged, *observers]
     if progress and host.main:
         bar = Progress(cfg, steps, initial=start)
-        observers.append(_Bar(bar, log, per_chunk=host.distributed))
-    observers.append(_Events(events))
+        observers.append(ProgressBar(bar, log, per_chunk=host.distributed))
+    info = RunInfo(run_dir, cfg, start, steps, host.main)
+    for o in observers:
+        o.start(info)
     plan = chunk_plan(cfg, start)
     run_s, n_done = 0.0, 0
     try:
