@@ -173,7 +173,8 @@ class Engine:
 
             def evaluate(state):
                 k_eval, key = jax.random.split(state.key)
-                ev = self.evaluate(algo.policy_params(state), k_eval, algo)
+                with jax.named_scope("evaluate"):
+                    ev = self.evaluate(algo.policy_params(state), k_eval, algo)
                 ev["eval_iteration"] = state.iteration
                 ev["env_steps"] = state.iteration * steps
                 if callback is not None:

@@ -127,7 +127,8 @@ class OffPolicy:
             return (env_state, next_obs, buffer), stats
 
         xs = (jnp.arange(cfg.offpolicy.train_interval), jax.random.split(k_roll, cfg.offpolicy.train_interval))
-        (env_state, obs, buffer), (done, ep_ret) = jax.lax.scan(env_step, (st.env_state, st.obs, st.buffer), xs)
+        with jax.named_scope("collect"):   # the scopes label ops for benchmarks/profile_trace.py
+            (env_state, obs, buffer), (done, ep_ret) = jax.lax.scan(env_step, (st.env_state, st.obs, st.buffer), xs)
 
         # updates, once warm-up is over and the buffer can fill a batch (the same for every seed of a
         # run; under vmap the branch is a select, so the skipped updates are computed and dropped)
@@ -137,11 +138,13 @@ class OffPolicy:
 
         def group(ls, k):
             k_sample, k_learn = jax.random.split(k)
-            batches = jax.vmap(lambda kk: self.buffer.sample(buffer, kk).experience)(
-                jax.random.split(k_sample, cfg.offpolicy.policy_freq))
+            with jax.named_scope("sample"):
+                batches = jax.vmap(lambda kk: self.buffer.sample(buffer, kk).experience)(
+                    jax.random.split(k_sample, cfg.offpolicy.policy_freq))
             return learner.update(k_learn, ls, batches)
 
-        new_ls, met = jax.lax.scan(group, st.learner, jax.random.split(k_upd, self.groups))
+        with jax.named_scope("updates"):
+            new_ls, met = jax.lax.scan(group, st.learner, jax.random.split(k_upd, self.groups))
         ls = jax.tree_util.tree_map(lambda new, old: jnp.where(ready, new, old), new_ls, st.learner)
         met = {k: jnp.where(ready, jnp.mean(v), 0.0) for k, v in met.items()}
         n = jnp.sum(done)

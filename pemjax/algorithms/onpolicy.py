@@ -100,25 +100,30 @@ class OnPolicy:
     def iteration(self, ts: TrainState):
         cfg, env = self.cfg, self.env
         key, k_roll, k_actor, k_critic = jax.random.split(ts.key, 4)
-        env_state, obs, traj = rollout(env, self.actors, self.critic, ts.actor_params, ts.critic_params,
-                                       ts.env_state, ts.obs, k_roll, cfg.onpolicy.rollout_len, cfg.reward_reduce)
+        # the named scopes label the compiled ops for benchmarks/profile_trace.py (metadata only)
+        with jax.named_scope("rollout"):
+            env_state, obs, traj = rollout(env, self.actors, self.critic, ts.actor_params, ts.critic_params,
+                                           ts.env_state, ts.obs, k_roll, cfg.onpolicy.rollout_len, cfg.reward_reduce)
         t_len, n_env = traj.reward.shape
-        values = VN.denormalize(ts.vnorm, traj.value, cfg.onpolicy.value_norm)
-        next_values = VN.denormalize(ts.vnorm, self.critic.apply(ts.critic_params, traj.final_global_state),
-                                     cfg.onpolicy.value_norm)
-        adv, returns = gae(values, traj.reward, next_values, traj.terminated.astype(jnp.float32),
-                           traj.truncated, cfg.gamma, cfg.onpolicy.gae_lambda)
+        with jax.named_scope("gae"):
+            values = VN.denormalize(ts.vnorm, traj.value, cfg.onpolicy.value_norm)
+            next_values = VN.denormalize(ts.vnorm, self.critic.apply(ts.critic_params, traj.final_global_state),
+                                         cfg.onpolicy.value_norm)
+            adv, returns = gae(values, traj.reward, next_values, traj.terminated.astype(jnp.float32),
+                               traj.truncated, cfg.gamma, cfg.onpolicy.gae_lambda)
 
         flat = lambda x: x.reshape((t_len * n_env,) + x.shape[2:])
         adv_f = flat(adv)
-        adv_n = (adv_f - jnp.mean(adv_f)) / (jnp.std(adv_f) + 1e-5)   # once per iteration
         update = self.actor_update.sequential if cfg.sequential else self.actor_update.simultaneous
-        actor_params, actor_opt, pem_state, a_met = update(
-            k_actor, ts.actor_params, ts.actor_opt, ts.pem, flat(traj.obs), flat(traj.action),
-            flat(traj.log_prob), adv_n, avail=None if traj.avail is None else flat(traj.avail))
-        critic_params, critic_opt, vnorm, c_met = self.critic_update(
-            k_critic, ts.critic_params, ts.critic_opt, ts.vnorm, flat(traj.global_state), flat(traj.value),
-            flat(returns))
+        with jax.named_scope("actor_update"):
+            adv_n = (adv_f - jnp.mean(adv_f)) / (jnp.std(adv_f) + 1e-5)   # once per iteration
+            actor_params, actor_opt, pem_state, a_met = update(
+                k_actor, ts.actor_params, ts.actor_opt, ts.pem, flat(traj.obs), flat(traj.action),
+                flat(traj.log_prob), adv_n, avail=None if traj.avail is None else flat(traj.avail))
+        with jax.named_scope("critic_update"):
+            critic_params, critic_opt, vnorm, c_met = self.critic_update(
+                k_critic, ts.critic_params, ts.critic_opt, ts.vnorm, flat(traj.global_state), flat(traj.value),
+                flat(returns))
 
         ts = TrainState(actor_params=actor_params, critic_params=critic_params, actor_opt=actor_opt,
                         critic_opt=critic_opt, pem=pem_state, vnorm=vnorm, env_state=env_state, obs=obs, key=key,

@@ -133,10 +133,12 @@ class TD3(ContinuousActorCritic):
             ls, loss = self._critic_step(ls, batch, k)
             return {**ls, "target_critic": polyak(ls["target_critic"], ls["critic"], tau)}, loss
 
-        ls, critic_losses = jax.lax.scan(critic_body, ls, (batches, keys[:-1]))
+        with jax.named_scope("critic_update"):
+            ls, critic_losses = jax.lax.scan(critic_body, ls, (batches, keys[:-1]))
         last = jax.tree_util.tree_map(lambda v: v[-1], batches)
-        ls, actor_loss = self._actor_step(ls, last, keys[-1])   # the actors' targets only after theirs
-        ls = {**ls, "target_actor": polyak(ls["target_actor"], ls["actor"], tau)}
+        with jax.named_scope("actor_update"):
+            ls, actor_loss = self._actor_step(ls, last, keys[-1])   # the actors' targets only after theirs
+            ls = {**ls, "target_actor": polyak(ls["target_actor"], ls["actor"], tau)}
         return ls, {"critic_loss": jnp.mean(critic_losses), "actor_loss": actor_loss}
 
     def export(self, ls) -> Dict[str, Any]:
