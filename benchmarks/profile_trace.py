@@ -12,9 +12,10 @@ XLA dropped it, from the loop the op runs in), where the engine's named scopes p
   agent's epochs and minibatches, PEM), ``critic_update``;
 - off-policy: ``collect`` (exploring env steps into the buffer), ``sample`` (replay batches),
   ``critic_update`` / ``actor_update`` (TD3's; MASAC and Q-learning updates count as ``updates``);
-- ``evaluate`` (the deterministic evaluation), and ``other`` (loop control, counters, metrics).
+- ``evaluate`` (the deterministic evaluation), and ``other`` (the call's start: network init, env
+  reset, the off-policy buffer's zeroing; loop control, counters, metrics).
 
-Printed: the call's wall time; per phase the summed op time, its share, and the same per env step;
+Printed: the call's wall time traced and untraced (the profiler's overhead apart); per phase the summed op time, its share, and the same per env step;
 the ops with the largest own time. With two threads XLA can run independent ops at once, so the
 summed op time may exceed the wall time; ``outside ops`` is the wall time not covered by any op
 (dispatch, host callbacks, idle threads).
@@ -130,7 +131,7 @@ def profile(config: str, algo: str, seeds: int, iterations: int, overrides: Dict
     from pemjax.train import make_train
 
     base = B.make_config(config, algo, overrides)
-    cfg = B.make_config(config, algo, {**overrides, "seeds": seeds, "eval_every": iterations,
+    cfg = B.make_config(config, algo, {**overrides, "seeds": seeds, "eval_every": iterations, "checkpoint_every": 0,
                                        "total_steps": iterations * base.iteration_steps})
     train = make_train(cfg)
     keys, ids = jax.random.split(jax.random.PRNGKey(0), seeds), jnp.arange(seeds)
@@ -140,6 +141,9 @@ def profile(config: str, algo: str, seeds: int, iterations: int, overrides: Dict
     phase_of_op, containers = hlo_ops(hlo)
     jax.block_until_ready(compiled(keys, ids))   # warm-up, untimed
     keys = jax.random.split(jax.random.PRNGKey(1), seeds)
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(keys, ids))   # the same call untraced: the profiler's overhead apart
+    untraced = time.perf_counter() - t0
     with tempfile.TemporaryDirectory() as tmp:
         with jax.profiler.trace(tmp, create_perfetto_trace=True):
             t0 = time.perf_counter()
@@ -162,15 +166,16 @@ def profile(config: str, algo: str, seeds: int, iterations: int, overrides: Dict
     ops = [{"op": n, "phase": phase_of_op.get(n, "other"), "op_s": us / 1e6, "share": us / total_us}
            for n, us in op_us.most_common(top)]
     return {"config": config, "algo": algo, "seeds": seeds, "iterations": cfg.num_iterations,
-            "env_steps": steps, "wall_s": wall, "op_s": total_us / 1e6,
+            "env_steps": steps, "wall_s": wall, "untraced_wall_s": untraced, "op_s": total_us / 1e6,
             "outside_ops_s": max(wall - covered_us(events) / 1e6, 0.0), "env_steps_per_s": steps / wall,
             "thunk_events": len(events), "phases": phases, "top_ops": ops}
 
 
 def print_profile(r: Dict[str, Any]) -> None:
     print(f"\n{r['config']} / {B.ALGO_LABEL.get(r['algo'], r['algo'])}, {r['seeds']} seed(s), {r['iterations']} "
-          f"iterations = {r['env_steps']:,} env steps: wall {r['wall_s']:.3f} s ({r['env_steps_per_s']:,.0f} "
-          f"env-steps/s), ops {r['op_s']:.3f} s, outside ops {r['outside_ops_s']:.3f} s")
+          f"iterations = {r['env_steps']:,} env steps: wall {r['wall_s']:.3f} s traced, {r['untraced_wall_s']:.3f} s "
+          f"untraced ({r['env_steps'] / r['untraced_wall_s']:,.0f} env-steps/s); ops {r['op_s']:.3f} s, outside ops "
+          f"{r['outside_ops_s']:.3f} s")
     print("| phase | op time (s) | share | µs per env step |\n|---|---:|---:|---:|")
     for p in r["phases"]:
         print(f"| {p['phase']} | {p['op_s']:.3f} | {p['share']:.1%} | {p['us_per_env_step']:.2f} |")
