@@ -14,7 +14,7 @@ critic forward passes plus the env; GAE; evaluation) and the cost of one epoch o
 updates. Printed per env step of all seeds together, with the load average at start.
 
     python benchmarks/profile_train.py [--env sar] [--algo pem_happo] [--seeds 4] [--epochs 1,5]
-        [--iterations 10] [--set KEY=VALUE ...]
+        [--iterations 10] [--set KEY=VALUE ...] [--out JSON]
 
 XLA's flags are the caller's: the study scripts set ``--xla_cpu_multi_thread_eigen=false``,
 ``make train`` does not; run it both ways to compare.
@@ -39,6 +39,7 @@ def parse_args(argv=None):
     p.add_argument("--iterations", type=int, default=10, help="iterations per timed call (default 10)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="config override, as for pemjax train (repeatable)")
+    p.add_argument("--out", default=None, help="also write the figures as JSON here (with machine and load)")
     a = p.parse_args(argv)
     try:
         a.epochs = sorted({int(e) for e in a.epochs.split(",") if e.strip()})
@@ -78,6 +79,7 @@ def main(argv=None) -> int:
         fail(str(e))
     if family_of(base.algo) != "onpolicy":
         fail(f"--algo {a.algo}: the epoch split applies to the on-policy algorithms only")
+    started, load = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), list(os.getloadavg())
     print(f"profile_train: {a.env} / {a.algo}, {a.seeds} seeds x {base.num_envs} envs x "
           f"{base.onpolicy.rollout_len}-step "
           f"rollouts, eval every {base.eval_every} iterations ({base.eval_episodes} episodes), load average "
@@ -128,6 +130,19 @@ def main(argv=None) -> int:
           f"{slope * cfg_e:.2f} us ({100 * slope * cfg_e / total:.0f}%; {slope:.2f} us per epoch), the rest "
           f"(rollout with the env, GAE, evaluation) {fixed:.2f} us ({100 * fixed / total:.0f}%), of which the "
           f"env alone {env_us:.2f} us ({100 * env_us / total:.0f}%)", flush=True)
+    if a.out:
+        import platform
+
+        from pemjax.host.atomic import write_json
+        write_json(a.out, {
+            "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
+                        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+                        "started_utc": started, "load_average_start": load, "load_average_end": list(os.getloadavg())},
+            "args": {k: v for k, v in vars(a).items() if k != "out"},
+            "env_alone_us_per_step": env_us, "us_per_step_by_epochs": {str(e): v for e, v in per_step.items()},
+            "config_epochs": cfg_e, "us_per_step": total, "updates_us": slope * cfg_e, "rest_us": fixed,
+            "env_steps_per_s": 1e6 / total})
+        print(f"wrote {a.out}")
     return 0
 
 
