@@ -20,6 +20,16 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
+
+def load_script(rel: str):
+    """A benchmark or experiment script (``rel`` from the repository root) imported as a module."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(Path(rel).stem, ROOT / rel)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
 #: XLA_FLAGS as the user gave them (what a production run would use)
 USER_XLA_FLAGS = os.environ.get("XLA_FLAGS", "")
 if not os.environ.get("PEMJAX_TEST_XLA_DEFAULTS"):
