@@ -42,7 +42,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -226,24 +225,12 @@ def _fmt(x: Optional[float]) -> str:
 
 
 def machine() -> Dict[str, Any]:
-    """The machine, the time (UTC) and the load average (1/5/15 min) as the run starts."""
-    import time
+    """The machine (``bench_train.machine_info``), the time (UTC) and the load average (1/5/15 min) as
+    the run starts."""
+    from bench_train import load_average, machine_info
 
-    model = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
-    except OSError:
-        pass
-    try:
-        load = [round(v, 2) for v in os.getloadavg()]
-    except OSError:
-        load = None
-    return {"platform": platform.platform(), "processor": model, "cpu_count": os.cpu_count(),
-            "python": platform.python_version(), "jax": jax.__version__, "backend": jax.default_backend(),
-            "devices": [str(d) for d in jax.devices()], "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ",
-                                                                                     time.gmtime()),
-            "load_average_start": load}
+    return {**machine_info(), "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "load_average_start": load_average()}
 
 
 def main(argv: Optional[List[str]] = None) -> dict:

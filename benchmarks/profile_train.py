@@ -79,7 +79,7 @@ def main(argv=None) -> int:
         fail(str(e))
     if family_of(base.algo) != "onpolicy":
         fail(f"--algo {a.algo}: the epoch split applies to the on-policy algorithms only")
-    started, load = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), list(os.getloadavg())
+    started, load = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), [round(v, 2) for v in os.getloadavg()]
     print(f"profile_train: {a.env} / {a.algo}, {a.seeds} seeds x {base.num_envs} envs x "
           f"{base.onpolicy.rollout_len}-step "
           f"rollouts, eval every {base.eval_every} iterations ({base.eval_episodes} episodes), load average "
@@ -131,13 +131,11 @@ def main(argv=None) -> int:
           f"(rollout with the env, GAE, evaluation) {fixed:.2f} us ({100 * fixed / total:.0f}%), of which the "
           f"env alone {env_us:.2f} us ({100 * env_us / total:.0f}%)", flush=True)
     if a.out:
-        import platform
-
+        from bench_train import load_average, machine_info
         from pemjax.host.atomic import write_json
         write_json(a.out, {
-            "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
-                        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-                        "started_utc": started, "load_average_start": load, "load_average_end": list(os.getloadavg())},
+            "machine": {**machine_info(), "xla_flags": os.environ.get("XLA_FLAGS", ""), "started_utc": started,
+                        "load_average_start": load, "load_average_end": load_average()},
             "args": {k: v for k, v in vars(a).items() if k != "out"},
             "env_alone_us_per_step": env_us, "us_per_step_by_epochs": {str(e): v for e, v in per_step.items()},
             "config_epochs": cfg_e, "us_per_step": total, "updates_us": slope * cfg_e, "rest_us": fixed,

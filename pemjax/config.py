@@ -726,19 +726,17 @@ def env_defaults(env: str) -> Dict[str, Any]:
         data = tomllib.load(f)
     base = data.pop("extends", None)
     algo = {name: sectioned(table) for name, table in data.pop("algo", {}).items()}
-    data = sectioned(data)
-    merged = env_defaults(base) if base else {}
-    for key, value in data.items():
-        before = merged.get(key)
-        merged[key] = {**before, **value} if isinstance(before, Mapping) and isinstance(value, Mapping) else value
-    if algo or "algo" in merged:
-        tables = dict(merged.get("algo", {}))
-        for name, table in algo.items():
-            before = tables.get(name, {})
-            tables[name] = {k: ({**before[k], **v} if isinstance(before.get(k), Mapping) and isinstance(v, Mapping)
-                                else v) for k, v in {**before, **table}.items()}
-        merged["algo"] = tables
-    return merged
+    data = {**sectioned(data), **({"algo": algo} if algo else {})}
+    return _merged(env_defaults(base), data) if base else data
+
+
+def _merged(base: Mapping[str, Any], over: Mapping[str, Any]) -> Dict[str, Any]:
+    """``over`` on top of ``base``, tables (mappings) merged key by key at every depth."""
+    out = dict(base)
+    for key, value in over.items():
+        before = out.get(key)
+        out[key] = _merged(before, value) if isinstance(before, Mapping) and isinstance(value, Mapping) else value
+    return out
 
 
 def load_config(env: str = "spread", algo: str = "pem_happo", overrides: Optional[Mapping[str, Any]] = None,
