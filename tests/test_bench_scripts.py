@@ -209,6 +209,7 @@ def test_learning_check_tiny_run(tmp_path, monkeypatch, capsys):
     assert Path(row["run_dir"]).is_dir() and (Path(row["run_dir"]) / "summary.json").exists()
 
 
+@pytest.mark.integration   # a whole study script end to end, resumed: the integration suite
 def test_mpe_table1_tiny_run_resume_and_pem_comparison(tmp_path, monkeypatch, capsys):
     t1 = _load("experiments/mpe_table1.py")
     real = t1.config_for
@@ -288,6 +289,7 @@ def test_mpe_table1_tiny_run_resume_and_pem_comparison(tmp_path, monkeypatch, ca
     assert not (tmp_path / "m2").exists()
 
 
+@pytest.mark.integration   # a whole study script end to end, resumed: the integration suite
 def test_a_study_cell_cut_short_resumes_its_run_from_the_checkpoint(tmp_path):
     """A cell whose run stopped after its first checkpoint (an event raising there, as a kill would
     stop it) is continued by the next ``train_row`` of the same config: same run directory, resumed
@@ -316,6 +318,7 @@ def test_a_study_cell_cut_short_resumes_its_run_from_the_checkpoint(tmp_path):
     assert study.unfinished_run(cfg, runs) is None                                   # finished now
 
 
+@pytest.mark.integration   # a whole study script end to end, resumed: the integration suite
 def test_pem_ablation_and_entropy_noise_tiny_runs(tmp_path, monkeypatch, capsys):
     ab = _load("experiments/pem_ablation.py")
     real = ab.mode_config
