@@ -57,3 +57,5 @@ del _task
 # StarCraft-like micro-battles (per-step legal-action masks: env.avail_actions)
 register("protoss_5v5", "envs.smac:StarCraftLike", race="protoss")
 register("terran_5v5", "envs.smac:StarCraftLike", race="terran")
+# a cue shown at an episode's first step decides its last step's reward: solvable only with a memory
+register("memory_cue", "envs.memory:MemoryCue")

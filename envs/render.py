@@ -183,12 +183,14 @@ def render_episode(env: MultiAgentEnv, states_or_rollout: Any, path: Union[str, 
 
 
 def rollout_states(env: MultiAgentEnv, key: jax.Array, policy: Optional[Policy] = None,
-                   steps: Optional[int] = None, state_policy: Optional[Callable[[jax.Array, Any], jax.Array]] = None
-                   ) -> Any:
+                   steps: Optional[int] = None, state_policy: Optional[Callable[[jax.Array, Any], jax.Array]] = None,
+                   memory: Any = None) -> Any:
     """States of one episode, stacked along a leading time axis: the reset state, then one per
     step up to and including the step that ends the episode (at most ``steps``, default
     ``env.max_steps``). ``policy(key, obs) -> actions``, or ``state_policy(key, state) -> actions`` for
-    scripted policies that read the true state; default uniform random actions.
+    scripted policies that read the true state; default uniform random actions. A policy with a
+    memory (a recurrent network): ``memory`` its state at the episode's start and
+    ``policy(key, obs, memory) -> (actions, memory)``.
     Wrapped envs are rolled out unwrapped (auto-reset would hide the episode end)."""
     env = _unwrap(env)
     steps = env.max_steps if steps is None else int(steps)
@@ -202,13 +204,16 @@ def rollout_states(env: MultiAgentEnv, key: jax.Array, policy: Optional[Policy] 
         obs, state = env.reset(k_reset)
 
         def body(carry, k):
-            obs, state = carry
+            obs, state, mem = carry
             k_act, k_step = jax.random.split(k)
-            action = act(k_act, obs) if state_policy is None else state_policy(k_act, state)
+            if memory is not None:
+                action, mem = act(k_act, obs, mem)
+            else:
+                action = act(k_act, obs) if state_policy is None else state_policy(k_act, state)
             obs, state, _, term, trunc, _ = env.step(k_step, state, action)
-            return (obs, state), (state, jnp.any(term | trunc))
+            return (obs, state, mem), (state, jnp.any(term | trunc))
 
-        _, (states, done) = jax.lax.scan(body, (obs, state), jax.random.split(k_run, steps))
+        _, (states, done) = jax.lax.scan(body, (obs, state, memory), jax.random.split(k_run, steps))
         states = jax.tree.map(lambda s0, s: jnp.concatenate([s0[None], s]), state, states)
         return states, done
 

@@ -97,6 +97,10 @@ class OnPolicyConfig:
     value_norm: bool = True
     #: the critic: the value loss's weight
     value_loss_coef: float = 1.0
+    #: recurrent runs: steps per training chunk (HARL's data_chunk_length); each chunk starts from
+    #: the hidden state stored at its first step, and minibatches are drawn as whole chunks. Must
+    #: divide rollout_len
+    data_chunk_length: int = 10
 
 
 @dataclass(frozen=True)
@@ -271,6 +275,12 @@ class Config:
     activation: str = "relu"
     #: LayerNorm after each hidden layer (and on the inputs)
     layer_norm: bool = True
+    #: recurrent networks (the on-policy family: HARL's MLP -> GRU -> head for every actor and the
+    #: critic, hidden states carried through rollouts and evaluation, trained on chunks of
+    #: onpolicy.data_chunk_length steps from their stored states)
+    recurrent: bool = False
+    #: GRU layers stacked after the MLP when recurrent (width hidden[-1]; HARL's recurrent_n)
+    recurrent_layers: int = 1
     #: how per-agent rewards become the team reward the critic learns: "mean" or "sum"
     reward_reduce: str = "mean"
     #: deterministic evaluation every this many iterations (and always at the end)
@@ -620,6 +630,7 @@ def _validate_common(cfg: Config) -> None:
         _fail("activation", cfg.activation, f"valid: {', '.join(ACTIVATIONS)}")
     if cfg.reward_reduce not in ("mean", "sum"):
         _fail("reward_reduce", cfg.reward_reduce, "valid: mean, sum")
+    _positive_ints(cfg, ("recurrent_layers",))
 
 
 def _validate_trust_region(cfg: Config) -> None:
@@ -651,6 +662,16 @@ def _validate_onpolicy(cfg: Config) -> None:
     for key in ("num_minibatch", "critic_num_minibatch"):
         if cfg.batch_size % getattr(op, key):
             _fail(key, getattr(op, key), f"must divide the batch num_envs*rollout_len = {cfg.batch_size}")
+    if cfg.recurrent:
+        _positive_ints(op, ("data_chunk_length",))
+        if op.rollout_len % op.data_chunk_length:
+            _fail("data_chunk_length", op.data_chunk_length, f"must divide rollout_len={op.rollout_len} (a "
+                                                              f"recurrent rollout is trained in whole chunks)")
+        chunks = cfg.num_envs * (op.rollout_len // op.data_chunk_length)
+        for key in ("num_minibatch", "critic_num_minibatch"):
+            if chunks % getattr(op, key):
+                _fail(key, getattr(op, key), f"must divide the recurrent batch's {chunks} chunks "
+                                             f"(num_envs x rollout_len / data_chunk_length)")
 
 
 def _validate_pem(p: "PEMConfig") -> None:
@@ -676,6 +697,9 @@ def _validate_offpolicy(cfg: Config, env) -> None:
                                 + (" (drop --discrete)" if needs == "continuous" else " (add --discrete)"))
     if cfg.pem.mode != "off":
         _fail("pem.mode", cfg.pem.mode, f"{cfg.algo} has no PEM variant: use off")
+    if cfg.recurrent:
+        _fail("recurrent", cfg.recurrent, f"recurrent networks are on-policy only for now (happo, haa2c, hatrpo, "
+                                          f"mappo and their PEM variants); {cfg.algo} is feed-forward (drop it)")
     if cfg.onpolicy.entropy_measure != "mean":
         _fail("entropy_measure", cfg.onpolicy.entropy_measure, f"measures the on-policy family's entropy term; "
                                                                f"{cfg.algo} has none (use mean)")

@@ -9,6 +9,15 @@ env's format (the Gaussian mean / the most likely legal action). ::
     act, env = pemjax.load_policy("runs/20261221-101500_spread_pem_happo", seed=0)
     obs, state = env.reset(jax.random.PRNGKey(0))
     obs, state, reward, terminated, truncated, info = env.step(key, state, act(obs))
+
+A recurrent run (``recurrent = true``) carries its hidden states: ``act(obs, state=None, avail=None)``
+returns ``(actions, state)``; pass ``state=None`` at an episode's first step and the returned state
+after that (``act.recurrent`` is True)::
+
+    h = None
+    for t in range(env.max_steps):
+        a, h = act(obs, state=h)
+        obs, state, *_ = env.step(key, state, a)
 """
 from __future__ import annotations
 
@@ -17,6 +26,7 @@ from pathlib import Path
 from typing import Any, Callable, Optional, Tuple, Union
 
 import jax
+import jax.numpy as jnp
 
 from pemjax.config import Config, ConfigError, config_from_dict
 
@@ -64,6 +74,9 @@ def load_policy(run_dir: Union[str, Path], seed: int = 0, point: int = 0,
     params = jax.tree_util.tree_map(lambda x: x[run], raw["actor"])
     family = engine.algo
 
+    if getattr(family, "recurrent", False):
+        return _recurrent_act(family, params), engine.env.unwrapped
+
     @jax.jit
     def act(obs, avail: Optional[jax.Array] = None) -> jax.Array:
         single = obs.ndim == 2
@@ -72,3 +85,23 @@ def load_policy(run_dir: Union[str, Path], seed: int = 0, point: int = 0,
         return out[0] if single else out
 
     return act, engine.env.unwrapped
+
+
+def _recurrent_act(family, params) -> PolicyFn:
+    """A recurrent run's policy: ``act(obs, state=None, avail=None) -> (actions, state)``, ``state``
+    the hidden states it returned at the previous step of the same episode (None at an episode's
+    first step: zero states)."""
+    @jax.jit
+    def act(obs, state: Optional[jax.Array] = None, avail: Optional[jax.Array] = None):
+        single = obs.ndim == 2
+        batch = obs[None] if single else obs
+        e = batch.shape[0]
+        if state is None:
+            h, start = family.policy_state(e), jnp.ones((e,), bool)
+        else:
+            h, start = (state[None] if single else state), jnp.zeros((e,), bool)
+        a, h = family.policy_step(params, h, batch, start, None if avail is None else (avail[None] if single else avail))
+        return (a[0], h[0]) if single else (a, h)
+
+    act.recurrent = True
+    return act

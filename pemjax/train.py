@@ -112,17 +112,28 @@ class Engine:
         """Deterministic policy (of ``algo``, default the config's family), ``eval_episodes`` fresh
         episodes: the mean (and std) team return of each environment's first episode, and the
         normalized return and the win rate if the env reports them."""
-        env, cfg, policy = self.env, self.cfg, (algo or self.algo).policy
+        env, cfg = self.env, self.cfg
+        algo = algo or self.algo
         avail_of = jax.vmap(env.avail_actions) if hasattr(env, "avail_actions") else None
         k_reset, k_run = jax.random.split(key)
         obs, state = jax.vmap(env.reset)(jax.random.split(k_reset, cfg.eval_episodes))
         zeros = jnp.zeros((cfg.eval_episodes,))
         names = self.episode_metrics
+        # a recurrent policy carries its hidden states (zeroed where an episode starts); else ()
+        h0 = getattr(algo, "policy_state", lambda batch: None)(cfg.eval_episodes)
+        recurrent = h0 is not None
+        rnn0 = (h0, jnp.ones((cfg.eval_episodes,), bool)) if recurrent else ()
 
         def body(carry, k):
-            state, obs, seen, ret, norm, won, extra = carry
-            action = policy(params, obs, None if avail_of is None else avail_of(state))
+            (state, obs, seen, ret, norm, won, extra), rnn = carry
+            avail = None if avail_of is None else avail_of(state)
+            if recurrent:
+                action, h = algo.policy_step(params, rnn[0], obs, rnn[1], avail)
+            else:
+                action = algo.policy(params, obs, avail)
             obs, state, _, _, _, info = jax.vmap(env.step)(jax.random.split(k, cfg.eval_episodes), state, action)
+            if recurrent:
+                rnn = (h, info["episode_done"])
             first = jnp.logical_and(info["episode_done"], jnp.logical_not(seen))
             ret = jnp.where(first, info["episode_team_return"], ret)
             if "episode_normalized_return" in info:
@@ -130,10 +141,11 @@ class Engine:
             if "episode_won" in info:
                 won = jnp.where(first, info["episode_won"].astype(jnp.float32), won)
             extra = {n: jnp.where(first, info[f"episode_{n}"], extra[n]) for n in names}
-            return (state, obs, jnp.logical_or(seen, first), ret, norm, won, extra), None
+            return ((state, obs, jnp.logical_or(seen, first), ret, norm, won, extra), rnn), None
 
         init = (state, obs, jnp.zeros((cfg.eval_episodes,), bool), zeros, zeros, zeros, {n: zeros for n in names})
-        (_, _, seen, ret, norm, won, extra), _ = jax.lax.scan(body, init, jax.random.split(k_run, env.max_steps))
+        ((_, _, seen, ret, norm, won, extra), _), _ = jax.lax.scan(body, (init, rnn0),
+                                                                    jax.random.split(k_run, env.max_steps))
         # every registered env ends an episode within max_steps; statistics use completed ones only
         n = jnp.maximum(jnp.sum(seen), 1)
         mean = jnp.sum(jnp.where(seen, ret, 0.0)) / n

@@ -153,7 +153,8 @@ class ActorUpdate:
         updated agents' new/old ratios (recomputed over the whole batch after each agent).
 
         ``obs [B, N, D]``, ``actions [B, N, ...]``, ``old_logp [B, N]``, ``adv [B]``; ``avail [B, N, A]``
-        the legal actions of each sample (None: only the static masks)."""
+        the legal actions of each sample (None: only the static masks). Recurrent: ``obs`` a ``Seq``
+        of ``B`` chunks, the others ``[B, C, N, ...]`` / ``adv [B, C]``; minibatches are whole chunks."""
         actors, policy = self.actors, self.actors.policy
         n = actors.num_agents
         in_mask, a_mask = jnp.asarray(actors.input_mask), jnp.asarray(actors.action_mask)
@@ -161,16 +162,17 @@ class ActorUpdate:
         order = jax.random.permutation(k_perm, n)
         x_all = actors.actor_input(obs)
         take = lambda tree, i: jax.tree_util.tree_map(lambda v: v[i], tree)
+        ax = adv.ndim   # the agent axis of actions / log-probs / avail: 1, or 2 for recurrent chunks [B, C, N, ...]
 
         def agent_body(carry, inputs):
             params, opt_state, pem_state, factor = carry
             agent, k = inputs
             p_i, o_i, s_i = take(params, agent), take(opt_state, agent), take(pem_state, agent)
-            x_i, a_i = jnp.take(x_all, agent, axis=1), jnp.take(actions, agent, axis=1)
-            lp_i = jnp.take(old_logp, agent, axis=1)
+            x_i, a_i = actors.agent_input(x_all, agent), jnp.take(actions, agent, axis=ax)
+            lp_i = jnp.take(old_logp, agent, axis=ax)
             im, am = in_mask[agent], a_mask[agent]
             if avail is not None:   # [B, A]: this agent's legal actions per sample
-                am = jnp.logical_and(am, jnp.take(avail, agent, axis=1))
+                am = jnp.logical_and(am, jnp.take(avail, agent, axis=ax))
 
             def make_objective(mb):
                 am = mb["am"] if "am" in mb else a_mask[agent]
@@ -221,9 +223,10 @@ class ActorUpdate:
 
             def objective(p):
                 out, std = actors.apply_all(p, mb["x"])
-                logp = policy.log_prob(mb["a"], out, std, am)              # [b, N]
-                h = jnp.mean(policy.entropy(out, std, am), axis=0)           # [N]
-                l_clip = self.objective(logp, mb["old_logp"], mb["adv"][:, None], 1.0, self.clip)
+                logp = policy.log_prob(mb["a"], out, std, am)              # [b, N] (recurrent [b, C, N])
+                samples = tuple(range(mb["adv"].ndim))
+                h = jnp.mean(policy.entropy(out, std, am), axis=samples)     # [N]
+                l_clip = self.objective(logp, mb["old_logp"], mb["adv"][..., None], 1.0, self.clip)
                 ratio = jnp.exp(logp - mb["old_logp"])
                 aux = {"approx_kl": jnp.mean((ratio - 1.0) - (logp - mb["old_logp"])),
                        "clip_frac": jnp.mean((jnp.abs(ratio - 1.0) > self.clip).astype(jnp.float32)),

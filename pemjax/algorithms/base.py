@@ -16,6 +16,10 @@ seed's pytree state:
   rendering, on a batch of environments: ``obs [E, N, obs_dim]``, ``avail [E, N, A]`` bools (legal
   actions) or ``None`` for environments without per-step masks; actions in the env's format.
 - ``policy_params(state)``: the parameters ``policy`` takes.
+- optionally, a policy with a memory (recurrent networks; then ``recurrent`` is True):
+  ``policy_state(batch)``, its zero hidden states for ``batch`` environments (None: stateless), and
+  ``policy_step(params, h, obs, start, avail) -> (actions, h)``, ``start [E]`` True where ``obs``
+  begins an episode. The engine's evaluation and ``load_policy`` use these when present.
 - ``export(state) -> dict``: the pytree written to ``params.msgpack`` at the end of a run; its
   ``"actor"`` entry is what ``policy`` takes (``pemjax render`` reads it back).
 

@@ -37,7 +37,8 @@ class CriticUpdate:
                    value_norm=op.value_norm, value_loss_coef=op.value_loss_coef)
 
     def __call__(self, key, params, opt_state, vnorm, global_state, old_values, returns):
-        """``global_state [B, G]``, ``old_values [B]`` (normalised scale), ``returns [B]`` (raw)."""
+        """``global_state [B, G]``, ``old_values [B]`` (normalised scale), ``returns [B]`` (raw); for a
+        recurrent critic ``global_state`` is a ``Seq`` of chunks and the others ``[B, C]``."""
         batch = {"gs": global_state, "v_old": old_values, "ret": returns}
 
         def epoch(carry, k):
@@ -50,7 +51,7 @@ class CriticUpdate:
                 target = VN.normalize(vnorm, mb["ret"], self.value_norm)
 
                 def loss(p):
-                    v = self.critic.apply(p, mb["gs"])
+                    v = self.critic.values(p, mb["gs"])
                     return self.value_loss_coef * critic_loss(v, mb["v_old"], target, clip=self.clip,
                                                               value_clip=self.value_clip, use_huber=self.use_huber,
                                                               huber_delta=self.huber_delta)

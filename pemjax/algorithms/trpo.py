@@ -172,15 +172,16 @@ class TrustRegionUpdate:
         order = jax.random.permutation(key, n)
         x_all = actors.actor_input(obs)
         take = lambda tree, i: jax.tree_util.tree_map(lambda v: v[i], tree)
+        ax = adv.ndim   # the agent axis: 1, or 2 for recurrent chunks (``obs`` a ``Seq``, ``adv [B, C]``)
 
         def agent_body(carry, agent):
             params, pem_state, factor = carry
             p_i, s_i = take(params, agent), take(pem_state, agent)
-            x_i, a_i = jnp.take(x_all, agent, axis=1), jnp.take(actions, agent, axis=1)
-            lp_i = jnp.take(old_logp, agent, axis=1)
+            x_i, a_i = actors.agent_input(x_all, agent), jnp.take(actions, agent, axis=ax)
+            lp_i = jnp.take(old_logp, agent, axis=ax)
             im, am = in_mask[agent], a_mask[agent]
             if avail is not None:
-                am = jnp.logical_and(am, jnp.take(avail, agent, axis=1))
+                am = jnp.logical_and(am, jnp.take(avail, agent, axis=ax))
             flat0, unravel = ravel_pytree(p_i)
             dist = lambda flat: policy.apply(unravel(flat), x_i, im)
             out0, std0 = jax.lax.stop_gradient(dist(flat0))

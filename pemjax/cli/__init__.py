@@ -104,7 +104,12 @@ def _render(args) -> int:
     if not 0 <= args.seed_index < cfg.seeds:
         raise ConfigError(f"render: --seed-index {args.seed_index} is out of range; the run has {cfg.seeds} seeds")
     act, env = load_policy(run, seed=args.seed_index, what="render")
-    states = rollout_states(env, jax.random.PRNGKey(args.episode_seed), lambda key, obs: act(obs))
+    if getattr(act, "recurrent", False):   # the hidden states travel with the episode, zero at its start
+        _, h0 = act(env.reset(jax.random.PRNGKey(0))[0])
+        states = rollout_states(env, jax.random.PRNGKey(args.episode_seed), lambda key, obs, h: act(obs, state=h),
+                                memory=jax.numpy.zeros_like(h0))
+    else:
+        states = rollout_states(env, jax.random.PRNGKey(args.episode_seed), lambda key, obs: act(obs))
     out = Path(args.out) if args.out else run / "episode.gif"
     render_episode(env, states, out, title=f"{cfg.env} / {cfg.algo}")
     print(f"wrote {out}")

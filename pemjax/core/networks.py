@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from typing import Sequence, Tuple
 
 import flax.linen as nn
+import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -81,7 +82,64 @@ class MLP(nn.Module):
         return x
 
 
+@flax.struct.dataclass
+class Seq:
+    """A minibatch of sequences for a recurrent network, batch-major: ``x [B, T, ...]`` the inputs,
+    ``h0 [B, ..., L, H]`` the hidden state the sequence starts from (as stored by the rollout, before
+    any reset), ``start [B, T]`` True where an episode starts at that step (the hidden state is
+    zeroed before the step, as HARL's masks do)."""
+    x: jax.Array
+    h0: jax.Array
+    start: jax.Array
+
+
+def gru_cell(w_i, w_h, b_i, b_h, x, h):
+    """One step of PyTorch's (and HARL's) GRU: gates ``r, z`` and candidate ``n`` from the input's
+    ``x @ w_i + b_i`` and the state's ``h @ w_h + b_h`` (each ``[..., 3H]`` in the order r, z, n),
+    ``n = tanh(i_n + r * h_n)``, ``h' = (1 - z) * n + z * h``."""
+    gi, gh = x @ w_i + b_i, h @ w_h + b_h
+    i_r, i_z, i_n = jnp.split(gi, 3, axis=-1)
+    h_r, h_z, h_n = jnp.split(gh, 3, axis=-1)
+    r, z = jax.nn.sigmoid(i_r + h_r), jax.nn.sigmoid(i_z + h_z)
+    n = jnp.tanh(i_n + r * h_n)
+    return (1.0 - z) * n + z * h
+
+
+class GRUStack(nn.Module):
+    """``layers`` stacked GRU cells over time (HARL's ``RNNLayer``: orthogonal weights, zero
+    biases), the state zeroed wherever an episode starts, then a LayerNorm on the top layer's
+    output. Time-major: ``x [T, B, F]``, ``h0 [B, L, H]``, ``start [T, B]`` -> ``(y [T, B, H], h_T)``."""
+    features: int
+    layers: int = 1
+
+    @nn.compact
+    def __call__(self, x, h0, start):
+        hdim = self.features
+        cells = []
+        for layer in range(self.layers):
+            fan_in = x.shape[-1] if layer == 0 else hdim
+            cells.append((self.param(f"w_i{layer}", orthogonal(1.0), (fan_in, 3 * hdim)),
+                          self.param(f"w_h{layer}", orthogonal(1.0), (hdim, 3 * hdim)),
+                          self.param(f"b_i{layer}", nn.initializers.zeros, (3 * hdim,)),
+                          self.param(f"b_h{layer}", nn.initializers.zeros, (3 * hdim,))))
+
+        def step(h, inp):
+            x_t, s_t = inp
+            h = jnp.where(s_t[..., None, None], 0.0, h)
+            y, new = x_t, []
+            for layer, cell in enumerate(cells):
+                y = gru_cell(*cell, y, h[..., layer, :])
+                new.append(y)
+            return jnp.stack(new, axis=-2), y
+
+        h_t, ys = jax.lax.scan(step, h0, (x, start))
+        return nn.LayerNorm(epsilon=1e-5)(ys), h_t
+
+
 class Actor(nn.Module):
+    """HARL's actor: input LayerNorm, MLP, (``recurrent_layers`` > 0: a GRU stack of width
+    ``hidden[-1]``), the action head. Feed-forward: ``(obs, obs_mask) -> (out, std)``; recurrent
+    (time-major, see ``GRUStack``): ``(obs [T, B, D], obs_mask, h0, start) -> ((out, std), h_T)``."""
     action_dim: int
     continuous: bool
     hidden: Sequence[int] = (128, 128)
@@ -89,31 +147,64 @@ class Actor(nn.Module):
     layer_norm: bool = True
     std_x_coef: float = 1.0
     std_y_coef: float = 0.5
+    recurrent_layers: int = 0
 
     @nn.compact
-    def __call__(self, obs, obs_mask):
+    def __call__(self, obs, obs_mask, h0=None, start=None):
         x = MaskedLayerNorm()(obs, obs_mask) if self.layer_norm else obs * obs_mask
         x = MLP(self.hidden, self.activation, self.layer_norm)(x)
+        if self.recurrent_layers:
+            x, h_t = GRUStack(self.hidden[-1], self.recurrent_layers)(x, h0, start)
         out = nn.Dense(self.action_dim, kernel_init=orthogonal(0.01),
                        bias_init=nn.initializers.zeros)(x)
         if self.continuous:
             log_std = self.param("log_std", nn.initializers.constant(self.std_x_coef), (self.action_dim,))
             std = jax.nn.sigmoid(log_std / self.std_x_coef) * self.std_y_coef
-            return out, jnp.broadcast_to(std, out.shape)
-        return out, jnp.ones_like(out)
+            dist = (out, jnp.broadcast_to(std, out.shape))
+        else:
+            dist = (out, jnp.ones_like(out))
+        return (dist, h_t) if self.recurrent_layers else dist
 
 
 class Critic(nn.Module):
+    """HARL's centralized V critic on the global state: LayerNorm, MLP, (``recurrent_layers`` > 0:
+    a GRU stack, time-major as ``Actor``'s: ``(state, h0, start) -> (v, h_T)``), the value head."""
     hidden: Sequence[int] = (128, 128)
     activation: str = "relu"
     layer_norm: bool = True
+    recurrent_layers: int = 0
 
     @nn.compact
-    def __call__(self, state):
+    def __call__(self, state, h0=None, start=None):
         x = nn.LayerNorm(epsilon=1e-5)(state) if self.layer_norm else state
         x = MLP(self.hidden, self.activation, self.layer_norm)(x)
+        if self.recurrent_layers:
+            x, h_t = GRUStack(self.hidden[-1], self.recurrent_layers)(x, h0, start)
         v = nn.Dense(1, kernel_init=orthogonal(1.0), bias_init=nn.initializers.zeros)(x)
-        return v[..., 0]
+        return (v[..., 0], h_t) if self.recurrent_layers else v[..., 0]
+
+    @property
+    def state_shape(self) -> Tuple[int, int]:
+        """The hidden state of one sequence, ``(recurrent_layers, hidden[-1])``."""
+        return (self.recurrent_layers, self.hidden[-1])
+
+    def init_params(self, key, state_dim: int):
+        if not self.recurrent_layers:
+            return self.init(key, jnp.zeros((state_dim,)))
+        return self.init(key, jnp.zeros((1, 1, state_dim)), jnp.zeros((1,) + self.state_shape),
+                         jnp.zeros((1, 1), bool))
+
+    def values(self, params, state):
+        """V of ``state [..., G]``, or of every step of a ``Seq`` (``x [B, T, G]`` -> ``[B, T]``)."""
+        if isinstance(state, Seq):
+            v, _ = self.apply(params, state.x.swapaxes(0, 1), state.h0, state.start.swapaxes(0, 1))
+            return v.swapaxes(0, 1)
+        return self.apply(params, state)
+
+    def step(self, params, state, h, start):
+        """One recurrent step: ``state [B, G]``, ``h [B, L, H]``, ``start [B]`` -> ``(v [B], h')``."""
+        v, h = self.apply(params, state[None], h, start[None])
+        return v[0], h
 
 
 @dataclass(frozen=True)
@@ -122,11 +213,35 @@ class Policy:
     module: Actor
     continuous: bool
 
+    @property
+    def recurrent(self) -> bool:
+        return bool(self.module.recurrent_layers)
+
+    @property
+    def state_shape(self) -> Tuple[int, int]:
+        """The hidden state of one agent's actor, ``(recurrent_layers, hidden[-1])``."""
+        return (self.module.recurrent_layers, self.module.hidden[-1])
+
     def init(self, key, obs_dim: int):
-        return self.module.init(key, jnp.zeros((obs_dim,)), jnp.ones((obs_dim,), bool))
+        if not self.recurrent:
+            return self.module.init(key, jnp.zeros((obs_dim,)), jnp.ones((obs_dim,), bool))
+        return self.module.init(key, jnp.zeros((1, 1, obs_dim)), jnp.ones((obs_dim,), bool),
+                                jnp.zeros((1,) + self.state_shape), jnp.zeros((1, 1), bool))
 
     def apply(self, params, obs, obs_mask) -> Tuple[jax.Array, jax.Array]:
+        """Distribution parameters of ``obs [..., D]``, or of every step of a ``Seq`` of
+        observations (``x [B, T, D]`` -> each ``[B, T, A]``; ``obs_mask`` broadcastable to ``x``)."""
+        if isinstance(obs, Seq):
+            mask = jnp.broadcast_to(obs_mask, obs.x.shape).swapaxes(0, 1)
+            (out, std), _ = self.module.apply(params, obs.x.swapaxes(0, 1), mask, obs.h0,
+                                              obs.start.swapaxes(0, 1))
+            return out.swapaxes(0, 1), std.swapaxes(0, 1)
         return self.module.apply(params, obs, obs_mask)
+
+    def step(self, params, obs, obs_mask, h, start):
+        """One recurrent step: ``obs [B, D]``, ``h [B, L, H]``, ``start [B]`` -> ``(out, std, h')``."""
+        (out, std), h = self.module.apply(params, obs[None], obs_mask, h, start[None])
+        return out[0], std[0], h
 
     def sample(self, key, out, std, amask):
         if self.continuous:
