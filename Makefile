@@ -58,8 +58,8 @@ setup-pz122: $(PZ122)/.installed
 test: $(STAMP) $(PZ122)/.installed
 	$(PY) -m pytest
 
-# the tests that run their own CLI processes (two-process training, kill-and-resume chains) and the study
-# scripts end to end with a resume: CI runs them too
+# the tests that run their own CLI processes (two-process training, kill-and-resume chains), the study and
+# benchmark scripts end to end, and a recurrent run resumed: CI runs them too
 test-integration: $(STAMP)
 	$(PY) -m pytest -m integration -o addopts='-q --durations=10 -n 2 --dist loadfile'
 

@@ -1,4 +1,6 @@
-"""Training throughput and time-to-target on spread, under two named configurations.
+"""Training throughput and time-to-target on spread, under two named configurations (and, on
+request, the StarCraft-like ``protoss_5v5`` under HARL's SMACv2 settings, feed-forward and recurrent:
+``--configs harl-smac,harl-smac-recurrent``).
 
 Throughput: ``jax.jit(jax.vmap(train))`` for 1, 8 and 32 seeds. Compile time is
 ``lower().compile()``; the steady state is timed over repeated calls of the compiled function
@@ -70,7 +72,13 @@ CONFIGS: Dict[str, Dict[str, Any]] = {
                         "critic_num_minibatch": 4},
     # HARL's MPE settings = the file defaults: 20 envs x 200, 5 epochs x 1 minibatch, [128,128] ReLU+LN
     "harl-mpe": {},
+    # the StarCraft-like protoss map under HARL's SMACv2 settings (pemjax/configs/smac.toml), feed-forward
+    # and with recurrent networks (the same settings plus recurrent = true: HARL's MLP -> GRU, chunks of 10)
+    "harl-smac": {"env": "protoss_5v5"},
+    "harl-smac-recurrent": {"env": "protoss_5v5", "recurrent": True},
 }
+#: what --configs runs by default (the StarCraft-like pair on request: --configs harl-smac,harl-smac-recurrent)
+DEFAULT_CONFIGS = ("jaxmarl-ippo-ff", "harl-mpe")
 #: the off-policy family under HARL's off-policy MPE settings (the mpe.toml [algo.<name>] tables:
 #: 20 envs, train every 50 steps with 50 updates of batch 1000 from a 1e6 buffer, [128,128] ReLU),
 #: timed past the warm-up (warmup_steps 0) so that every timed iteration updates
@@ -123,7 +131,8 @@ def make_config(config_name: str, algo: str, extra: Dict[str, Any]):
     if config_name == OFFPOLICY_CONFIG:   # DDQN / QMIX act on spread's discrete action space
         disc = {"env_kwargs": {"continuous": False}} if algo in ("ddqn", "qmix") else {}
         return load_config(ENV, algo, {**OFFPOLICY_OVERRIDES, **disc, **extra})
-    return load_config(ENV, algo, {**CONFIGS[config_name], **extra})
+    over = dict(CONFIGS[config_name])
+    return load_config(over.pop("env", ENV), algo, {**over, **extra})
 
 
 class Watchdog:
@@ -385,6 +394,9 @@ def goals(tp: Sequence[Dict[str, Any]], ttt: Sequence[Dict[str, Any]], target: f
     m4 = next((r for r in off if (r["algo"], r["seeds"]) == ("matd3", 4)), None)
     add("MATD3 5M steps x 4 seeds in < 30 min (projected from the 4-seed rate, compile excluded)",
         OFFPOLICY_CONFIG, None if m4 is None else 5e6 * 4 / m4["steps_per_s"], 1800.0, higher_better=False, unit="s")
+    ff, rec = rate("harl-smac", "mappo"), rate("harl-smac-recurrent", "mappo")
+    add("recurrent MAPPO on protoss_5v5 >= 0.5x feed-forward MAPPO's env-steps/s (1 seed, same run)",
+        "harl-smac-recurrent", None if ff is None or rec is None else rec / ff, 0.5, unit="x")
     compiles = [r["compile_s"] for r in (*tp, *off, *ttt)]
     add("every compile <= 60 s (max over all compiles)", "all", max(compiles) if compiles else None, 60.0,
         higher_better=False, unit="s")
@@ -403,9 +415,10 @@ def goals_table(rows: Sequence[Dict[str, Any]]) -> str:
     lines = ["| goal | config | measured | threshold | result |", "|---|---|---:|---:|---|"]
     for g in rows:
         m = g["measured"]
-        m_txt = "—" if m is None else ("not reached" if m == float("inf") else fmt_rate(m) if g["unit"] !=
-                                       "s" else f"{m:.1f}")
-        t_txt = fmt_rate(g["threshold"]) if g["unit"] != "s" else f"{g['threshold']:.0f}"
+        m_txt = "—" if m is None else ("not reached" if m == float("inf") else f"{m:.2f}" if g["unit"] == "x"
+                                       else fmt_rate(m) if g["unit"] != "s" else f"{m:.1f}")
+        t_txt = (f"{g['threshold']:.2f}" if g["unit"] == "x" else fmt_rate(g["threshold"]) if g["unit"] != "s"
+                 else f"{g['threshold']:.0f}")
         m_unit = "" if m is None or m == float("inf") else f" {g['unit']}"
         lines.append(f"| {g['goal']} | {g['config']} | {m_txt}{m_unit} | {t_txt} {g['unit']} | {g['status']} |")
     return "\n".join(lines)
@@ -448,7 +461,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                         + ", ".join(OFFPOLICY_ALGOS) + "; 'none' to skip; default all)")
     p.add_argument("--offpolicy-seeds", default=None, help="vmapped seed counts for them (default 1,4; --quick: 1)")
     p.add_argument("--seeds-list", default=None, help="vmapped seed counts (default 1,8,32; --quick: 1,8)")
-    p.add_argument("--configs", default=",".join(CONFIGS), help="comma-separated, from: " + ", ".join(CONFIGS))
+    p.add_argument("--configs", default=",".join(DEFAULT_CONFIGS),
+                   help=f"comma-separated, from: {', '.join(CONFIGS)} (default {','.join(DEFAULT_CONFIGS)})")
     p.add_argument("--min-seconds", type=float, default=None,
                    help="timed seconds per measurement, after compile and a warm-up call (default 3; --quick 1.5)")
     p.add_argument("--quick", action="store_true", help="1 and 8 seeds only, shorter timing")
@@ -502,7 +516,8 @@ def main(argv=None) -> int:
     info["xla_flags"] = os.environ.get("XLA_FLAGS", "")
     load_start = load_average()
     tag = f" + overrides {json.dumps(a.overrides)}" if a.overrides else ""
-    print(f"# bench_train — {ENV}, {info['cpu_model']}, {info['usable_cores']} cores, jax {info['jax_version']} "
+    envs = ", ".join(dict.fromkeys(CONFIGS[c].get("env", ENV) for c in a.configs))
+    print(f"# bench_train — {envs}, {info['cpu_model']}, {info['usable_cores']} cores, jax {info['jax_version']} "
           f"({info['backend']}), XLA_FLAGS={info['xla_flags']!r}, load average at start {load_start}")
     print("configs: " + "; ".join(f"{c}{tag} = {json.dumps(CONFIGS[c]) if CONFIGS[c] else 'pemjax/configs/mpe.toml'}"
                                   for c in a.configs), flush=True)
@@ -544,7 +559,7 @@ def main(argv=None) -> int:
 
     g = goals(tp, ttt, a.target, comparable=not a.overrides, off=off)
     load_end = load_average()
-    print(f"\n## Training throughput on {ENV} (env-steps/s; config named per row{tag})\n")
+    print(f"\n## Training throughput on {envs} (env-steps/s; config named per row, harl-smac* on protoss_5v5{tag})\n")
     print(throughput_table(tp, comparable=not a.overrides))
     if off:
         print(f"\n## Off-policy training throughput on {ENV} ({OFFPOLICY_CONFIG}: the mpe.toml [algo.<name>] "

@@ -134,6 +134,7 @@ def test_bench_env_tiny_run(tmp_path, capsys):
     assert "spread ours 4 envs" in capsys.readouterr().out
 
 
+@pytest.mark.integration   # a whole benchmark script end to end: the integration suite
 def test_bench_train_tiny_run(tmp_path, capsys):
     out = tmp_path / "bench.json"
     argv = ["--configs", "jaxmarl-ippo-ff", "--algos", "mappo", "--seeds-list", "2", "--min-seconds", "0",

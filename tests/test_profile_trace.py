@@ -37,6 +37,7 @@ def test_profile_trace_attributes_each_op_to_its_named_scope():
     assert mod.phase_of("jit(f)/add") == "other"
 
 
+@pytest.mark.integration   # a whole benchmark script end to end: the integration suite
 def test_profile_trace_tiny_run(tmp_path, capsys):
     out = tmp_path / "profile.json"
     mod = _load("benchmarks/profile_trace.py")

@@ -165,6 +165,7 @@ def test_num_minibatch_dividing_the_steps_but_not_the_chunks_is_refused():
 
 
 # ---- a recurrent run: deterministic, evaluated with its state, resumed bitwise ---------------------
+@pytest.mark.integration   # two runs, a checkpoint resume and the exported policy: the integration suite
 def test_recurrent_run_is_deterministic_and_resumes_bitwise(tmp_path):
     from pemjax.host.runner import run_training
 

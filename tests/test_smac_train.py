@@ -180,6 +180,7 @@ def test_baselines_cli_prints_each_policy_and_refuses_bad_input(capsys):
         assert exc.value.code == 2 and needle in capsys.readouterr().err
 
 
+@pytest.mark.integration   # a whole study script end to end, resumed: the integration suite
 def test_smac_table2_tiny_run_resume_and_pem_comparison(tmp_path, monkeypatch, capsys):
     """The study end to end on terran (PEM+HAPPO, 2 seeds, 2 iterations, tiny networks: one compile):
     SMAC-scale returns (team return / 5) and win rates per seed, the table with the paper's figures,
