@@ -3,7 +3,8 @@
 ``protoss_5v5`` and ``terran_5v5`` (docs/SMAC.md; not the StarCraft II engine, so our figures are
 not the paper's number for number), discrete actions with per-step legal-action masks, HARL's
 SMACv2 algorithm settings (``pemjax/configs/smac.toml``: clip 0.2, 5 epochs of 1 minibatch, entropy
-0.01, gamma 0.99, lambda 0.95, Adam 5e-4, [64, 64] ReLU; an MLP where HARL uses a GRU), ``--seeds``
+0.01, gamma 0.99, lambda 0.95, Adam 5e-4, [64, 64] ReLU; an MLP where HARL uses a GRU, or with
+``--recurrent`` HARL's GRU networks and rollouts, ``experiments/smac_recurrent.toml``), ``--seeds``
 seeds trained at once per (map, algo) cell. After every cell the JSON, the tables and the figure are
 rewritten, so a study cut short keeps its finished cells and ``--resume`` continues it.
 
@@ -18,13 +19,14 @@ difference of their mean Finals (the paper claims +2.8 on protoss, +4.0 on terra
 figure: return and win-rate curves, mean ± 95% CI bands (the paper's Fig. 2).
 
     python experiments/smac_table2.py [--steps 1e6] [--seeds 4] [--envs protoss_5v5,terran_5v5]
-        [--algos mappo,happo,pem_happo,haa2c,pem_haa2c] [--resume]
+        [--algos mappo,happo,pem_happo,haa2c,pem_haa2c] [--resume] [--recurrent]
         [--out experiments/results/smac_table2_<budget>, e.g. smac_table2_1m] [--runs runs/smac_table2] [--no-progress]
 
 Writes ``smac_table2.json`` / ``.png`` into ``--out``.
 """
 from __future__ import annotations
 
+import functools
 import os
 import sys
 from pathlib import Path
@@ -62,15 +64,33 @@ def parse_args(argv=None):
     p.add_argument("--resume", action="store_true",
                    help="keep the cells already in --out's smac_table2.json (same --steps and --seeds) and run "
                         "only the others")
+    p.add_argument("--recurrent", action="store_true",
+                   help="HARL's recurrent networks and rollouts (experiments/smac_recurrent.toml: a GRU after the "
+                        "MLP, chunks of 10 steps, 20 envs x 160 steps); default --out "
+                        "experiments/results/smac_table2_recurrent_<budget>")
     a = p.parse_args(argv)
+    if a.recurrent:
+        a.out_study = "smac_table2_recurrent_{budget}"
     _study.check_common_arguments(a, fail, ENVS, example="1e6")
-    _study.make_configs(a, config_for, fail)
+    _study.make_configs(a, functools.partial(config_for, recurrent=a.recurrent), fail)
     return a
 
 
-def config_for(env: str, algo: str, steps: int, seeds: int):
+#: HARL's SMACv2 recurrent settings, on top of the env files' (``--recurrent``)
+RECURRENT_FILE = Path(__file__).resolve().parent / "smac_recurrent.toml"
+
+
+def recurrent_settings() -> Dict[str, Any]:
+    import tomllib
+
+    return tomllib.loads(RECURRENT_FILE.read_text())
+
+
+def config_for(env: str, algo: str, steps: int, seeds: int, recurrent: bool = False):
     # HARL's SMACv2 settings are the env files' defaults; only the budget and seeds are set here
-    return load_config(env, algo, {"total_steps": steps, "seeds": seeds})
+    # (and, --recurrent, HARL's recurrent settings)
+    extra = recurrent_settings() if recurrent else {}
+    return load_config(env, algo, {**extra, "total_steps": steps, "seeds": seeds})
 
 
 def cell_stats(row: Dict[str, Any]) -> Dict[str, Any]:

@@ -164,6 +164,21 @@ def test_num_minibatch_dividing_the_steps_but_not_the_chunks_is_refused():
         load_config("spread", "happo", {**TINY, "data_chunk_length": 10, "num_minibatch": 8})
 
 
+def test_smac_table2_recurrent_flag_gives_harls_recurrent_settings_on_top_of_the_map_files():
+    from conftest import load_script
+
+    study = load_script("experiments/smac_table2.py")
+    a = study.parse_args(["--recurrent", "--steps", "3e6", "--algos", "mappo,pem_happo"])
+    assert a.out.endswith("smac_table2_recurrent_3m")
+    for (env, algo), cfg in a.configs.items():
+        ff = load_config(env, algo, {"total_steps": 3_000_000, "seeds": 4})
+        assert (cfg.recurrent, cfg.recurrent_layers, cfg.onpolicy.data_chunk_length, cfg.onpolicy.rollout_len,
+                cfg.num_envs) == (True, 1, 10, 160, 20)
+        # nothing else changes: the feed-forward rows' settings with the recurrent keys set
+        assert cfg == ff.replace(recurrent=True, recurrent_layers=1, data_chunk_length=10, rollout_len=160)
+    assert not study.parse_args(["--steps", "1e6"]).configs[("terran_5v5", "happo")].recurrent
+
+
 # ---- a recurrent run: deterministic, evaluated with its state, resumed bitwise ---------------------
 @pytest.mark.integration   # two runs, a checkpoint resume and the exported policy: the integration suite
 def test_recurrent_run_is_deterministic_and_resumes_bitwise(tmp_path):
