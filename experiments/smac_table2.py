@@ -72,7 +72,7 @@ def parse_args(argv=None):
     if a.recurrent:
         a.out_study = "smac_table2_recurrent_{budget}"
     _study.check_common_arguments(a, fail, ENVS, example="1e6")
-    _study.make_configs(a, functools.partial(config_for, recurrent=a.recurrent), fail)
+    _study.make_configs(a, functools.partial(config_for, recurrent=True) if a.recurrent else config_for, fail)
     return a
 
 
