@@ -91,6 +91,41 @@ def test_a_reset_inside_a_sequence_equals_two_separate_episodes():
     assert std.shape == out.shape == (2, 8, 3)
 
 
+@pytest.mark.parametrize("shared", [True, False])
+def test_heterogeneous_agents_sequences_and_steps_use_each_agents_own_mask(shared):
+    """A shared (MAPPO) and a stacked (HAPPO) recurrent actor set over agents with different
+    observation masks: ``apply_all`` on a ``Seq`` equals each agent's network on its own slice
+    with its own mask, garbage in the padded entries changes nothing, and stepping through the
+    sequence with ``step_all`` gives the same outputs."""
+    from pemjax.core.networks import Actor, Policy, Seq
+    from pemjax.core.rollout import ActorSet
+
+    n, d, a = 3, 6, 4
+    obs_mask = np.ones((n, d), bool)
+    obs_mask[2, 4:] = False
+    policy = Policy(Actor(a, True, hidden=(8,), recurrent_layers=1), True)
+    actors = ActorSet(policy, n, shared=shared, obs_mask=obs_mask, action_mask=np.ones((n, a), bool))
+    params = actors.init(jax.random.PRNGKey(0))
+    k1, k2 = jax.random.split(jax.random.PRNGKey(4))
+    b, t = 2, 5
+    x = jax.random.normal(k1, (b, t, n, d))
+    h0 = jax.random.normal(k2, (b, n, 1, 8))
+    start = jnp.zeros((b, t), bool).at[1, 2].set(True)
+    seq = actors.actor_input(Seq(x=x, h0=h0, start=start))
+    out, _ = actors.apply_all(params, seq)
+    poisoned = actors.actor_input(Seq(x=x.at[:, :, 2, 4:].set(1e6), h0=h0, start=start))
+    np.testing.assert_array_equal(np.asarray(actors.apply_all(params, poisoned)[0]), np.asarray(out))
+    for i in range(n):
+        p_i = params if shared else jax.tree_util.tree_map(lambda v: v[i], params)
+        own, _ = policy.apply(p_i, ActorSet.agent_input(seq, i), jnp.asarray(actors.input_mask[i]))
+        np.testing.assert_allclose(np.asarray(out[:, :, i]), np.asarray(own), rtol=1e-5, atol=1e-6)
+    h, stepped = h0, []
+    for step in range(t):
+        o, _, h = actors.step_all(params, seq.x[:, step], h, start[:, step])
+        stepped.append(o)
+    np.testing.assert_allclose(np.stack(stepped, axis=1), np.asarray(out), rtol=1e-5, atol=1e-6)
+
+
 # ---- the chunked training inputs against the rollout -------------------------------------------------
 @pytest.mark.parametrize("algo,extra", [("happo", {}), ("mappo", {"env_kwargs": {"continuous": False, "max_steps": 7}})])
 def test_chunks_from_stored_states_reproduce_the_rollouts_log_probs_and_values(algo, extra):
