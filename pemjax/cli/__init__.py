@@ -111,7 +111,10 @@ def _render(args) -> int:
     else:
         states = rollout_states(env, jax.random.PRNGKey(args.episode_seed), lambda key, obs: act(obs))
     out = Path(args.out) if args.out else run / "episode.gif"
-    render_episode(env, states, out, title=f"{cfg.env} / {cfg.algo}")
+    try:
+        render_episode(env, states, out, title=f"{cfg.env} / {cfg.algo}")
+    except TypeError as e:   # an environment that cannot be drawn: say so in one line
+        raise ConfigError(f"render: {str(e).splitlines()[0]}") from None
     print(f"wrote {out}")
     return 0
 
