@@ -12,7 +12,7 @@ env's format (the Gaussian mean / the most likely legal action). ::
 
 A recurrent run (``recurrent = true``) carries its hidden states: ``act(obs, state=None, avail=None)``
 returns ``(actions, state)``; pass ``state=None`` at an episode's first step and the returned state
-after that (``act.recurrent`` is True)::
+after that (``act.recurrent`` is True; ``act.initial_state`` is the zero state of one env)::
 
     h = None
     for t in range(env.max_steps):
@@ -104,4 +104,5 @@ def _recurrent_act(family, params) -> PolicyFn:
         return (a[0], h[0]) if single else (a, h)
 
     act.recurrent = True
+    act.initial_state = family.policy_state(1)[0]   # [N, L, H] zeros: the state at an episode's start
     return act

@@ -120,9 +120,8 @@ class Engine:
         zeros = jnp.zeros((cfg.eval_episodes,))
         names = self.episode_metrics
         # a recurrent policy carries its hidden states (zeroed where an episode starts); else ()
-        h0 = getattr(algo, "policy_state", lambda batch: None)(cfg.eval_episodes)
-        recurrent = h0 is not None
-        rnn0 = (h0, jnp.ones((cfg.eval_episodes,), bool)) if recurrent else ()
+        recurrent = getattr(algo, "recurrent", False)
+        rnn0 = (algo.policy_state(cfg.eval_episodes), jnp.ones((cfg.eval_episodes,), bool)) if recurrent else ()
 
         def body(carry, k):
             (state, obs, seen, ret, norm, won, extra), rnn = carry

@@ -109,7 +109,8 @@ class OnPolicy:
                         vnorm=VN.valuenorm_init(), env_state=env_state, obs=obs, key=key,
                         iteration=jnp.zeros((), jnp.int32))
         if self.recurrent:
-            ts = RecurrentTrainState(**{f.name: getattr(ts, f.name) for f in dataclasses.fields(ts)}, rnn=self.initial_carry(cfg.num_envs))
+            fields = {f.name: getattr(ts, f.name) for f in dataclasses.fields(ts)}
+            ts = RecurrentTrainState(**fields, rnn=self.initial_carry(cfg.num_envs))
         return ts
 
     def initial_carry(self, batch: int):
@@ -133,7 +134,6 @@ class OnPolicy:
                 env_state, obs, traj = rollout(env, self.actors, self.critic, ts.actor_params, ts.critic_params,
                                                ts.env_state, ts.obs, k_roll, cfg.onpolicy.rollout_len,
                                                cfg.reward_reduce)
-                rnn = None
         with jax.named_scope("gae"):
             values = VN.denormalize(ts.vnorm, traj.value, cfg.onpolicy.value_norm)
             boot = traj.next_value if self.recurrent else self.critic.apply(ts.critic_params, traj.final_global_state)
@@ -155,7 +155,9 @@ class OnPolicy:
 
         ts = ts.replace(actor_params=actor_params, critic_params=critic_params, actor_opt=actor_opt,
                         critic_opt=critic_opt, pem=pem_state, vnorm=vnorm, env_state=env_state, obs=obs, key=key,
-                        iteration=ts.iteration + 1, **({"rnn": rnn} if self.recurrent else {}))
+                        iteration=ts.iteration + 1)
+        if self.recurrent:
+            ts = ts.replace(rnn=rnn)
         metrics = {**episode_stats(traj), **a_met, **c_met, "advantage_std": jnp.std(adv_f),
                    "value_mean": jnp.mean(values)}
         return ts, metrics

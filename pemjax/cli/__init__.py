@@ -105,9 +105,8 @@ def _render(args) -> int:
         raise ConfigError(f"render: --seed-index {args.seed_index} is out of range; the run has {cfg.seeds} seeds")
     act, env = load_policy(run, seed=args.seed_index, what="render")
     if getattr(act, "recurrent", False):   # the hidden states travel with the episode, zero at its start
-        _, h0 = act(env.reset(jax.random.PRNGKey(0))[0])
         states = rollout_states(env, jax.random.PRNGKey(args.episode_seed), lambda key, obs, h: act(obs, state=h),
-                                memory=jax.numpy.zeros_like(h0))
+                                memory=act.initial_state)
     else:
         states = rollout_states(env, jax.random.PRNGKey(args.episode_seed), lambda key, obs: act(obs))
     out = Path(args.out) if args.out else run / "episode.gif"

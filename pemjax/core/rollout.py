@@ -113,7 +113,6 @@ class ActorSet:
             a = self.policy.sample(key, out, std, amask)
         return a, self.policy.log_prob(a, out, std, amask)
 
-
     def act_step(self, key, params, obs, h, start, deterministic: bool = False, avail=None):
         """The recurrent ``act``: ``h [B, N, L, H]`` the actors' hidden states, ``start [B]`` True
         where an episode starts at ``obs``; returns ``(actions, log_probs, h')``."""
@@ -212,18 +211,22 @@ def rollout_recurrent(env, actors: ActorSet, critic: Critic, actor_params, criti
         value, critic_h = critic.step(critic_params, gs, rc.critic_h, rc.start)
         keys = jax.random.split(k_env, obs.shape[0])
         next_obs, env_state, reward, term, trunc, info = step_env(keys, env_state, action)
-        next_value, _ = critic.step(critic_params, info["final_global_state"], critic_h, jnp.zeros_like(rc.start))
         tr = Transition(obs=obs, global_state=gs, action=action, log_prob=log_prob, value=value,
                         reward=team_reward(reward, reward_reduce), terminated=jnp.any(term, axis=-1),
                         truncated=jnp.any(trunc, axis=-1), final_global_state=info["final_global_state"],
                         episode_done=info["episode_done"], episode_return=info["episode_team_return"],
-                        avail=avail, actor_h=rc.actor_h, critic_h=rc.critic_h, start=rc.start,
-                        next_value=next_value)
+                        avail=avail, actor_h=rc.actor_h, critic_h=rc.critic_h, start=rc.start)
         rc = RecurrentCarry(actor_h=actor_h, critic_h=critic_h, start=info["episode_done"])
         return (env_state, next_obs, rc, key), tr
 
     (env_state, obs, carry, _), traj = jax.lax.scan(body, (env_state, obs, carry, key), None, length)
-    return env_state, obs, carry, traj
+    # the bootstrap values, batched over all steps after the scan: step t left the critic state that
+    # step t + 1 carries in (before its reset), the last step the final carry's
+    left = jnp.concatenate([traj.critic_h[1:], carry.critic_h[None]])
+    t, e = traj.reward.shape
+    next_value, _ = critic.step(critic_params, traj.final_global_state.reshape((t * e, -1)),
+                                left.reshape((t * e,) + left.shape[2:]), jnp.zeros((t * e,), bool))
+    return env_state, obs, carry, traj.replace(next_value=next_value.reshape((t, e)))
 
 
 def chunked(x, chunk: int):
