@@ -8,6 +8,7 @@ explicit overrides.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import json
 import math
@@ -27,7 +28,7 @@ CONFIG_DIR = Path(__file__).parent / "configs"
 SWEEPABLE = ("clip", "entropy_coef", "gamma", "gae_lambda", "actor_lr", "critic_lr", "adam_eps", "max_grad_norm",
              "huber_delta", "value_loss_coef", "kl_threshold", "backtrack_coeff", "accept_ratio", "cg_damping",
              "polyak", "reward_scale", "td_huber_delta", "q_adam_eps", "q_weight_decay", "target_softmax_beta",
-             "expl_noise", "policy_noise", "noise_clip", "alpha_lr", "epsilon_finish",
+             "expl_noise", "policy_noise", "noise_clip", "alpha_lr", "epsilon_finish", "td_lambda",
              "pem.beta", "pem.beta0", "pem.coef")
 
 ACTIVATIONS = ("relu", "tanh")
@@ -225,6 +226,16 @@ class QLearningConfig:
     #: a smaller beta leans less on the maximum (large beta: the double-Q target); 0 (the default)
     #: is the double-Q target
     target_softmax_beta: float = 0.0
+    #: recurrent DDQN / QMIX (recurrent = true): the replay buffer's capacity in whole episodes,
+    #: per run (PyMARL's 5000; replaces buffer_size)
+    buffer_episodes: int = 5000
+    #: recurrent DDQN / QMIX: episodes per gradient update (PyMARL's 32; replaces replay_batch_size)
+    batch_episodes: int = 32
+    #: recurrent DDQN / QMIX: updates after each iteration's num_envs episodes (PyMARL: 1)
+    episode_updates: int = 1
+    #: recurrent DDQN / QMIX: TD(lambda) targets along each episode, in [0, 1] (0 = one-step
+    #: targets, the default; pymarl2's tuned QMIX uses 0.6). Needs recurrent = true (whole episodes)
+    td_lambda: float = 0.0
 
 
 #: the family sections of a ``Config``: section name -> its dataclass. Each section's keys are
@@ -275,9 +286,12 @@ class Config:
     activation: str = "relu"
     #: LayerNorm after each hidden layer (and on the inputs)
     layer_norm: bool = True
-    #: recurrent networks (the on-policy family: HARL's MLP -> GRU -> head for every actor and the
+    #: recurrent networks. The on-policy family: HARL's MLP -> GRU -> head for every actor and the
     #: critic, hidden states carried through rollouts and evaluation, trained on chunks of
-    #: onpolicy.data_chunk_length steps from their stored states)
+    #: onpolicy.data_chunk_length steps from their stored states. DDQN / QMIX: PyMARL's RNN agent
+    #: (MLP -> GRU -> Q head), one episode per env per iteration (num_envs x max_steps env steps),
+    #: trained on whole stored episodes (qlearning.buffer_episodes, batch_episodes, episode_updates,
+    #: td_lambda)
     recurrent: bool = False
     #: GRU layers stacked after the MLP when recurrent (width hidden[-1]; HARL's recurrent_n)
     recurrent_layers: int = 1
@@ -321,6 +335,8 @@ class Config:
         """Environment steps one iteration takes per seed: the on-policy rollout (``batch_size``), or
         the off-policy family's ``train_interval`` vectorised steps."""
         offpolicy = spec(self.algo).family == "offpolicy"
+        if offpolicy and self.recurrent:   # recurrent DDQN / QMIX: one whole episode slot per env
+            return self.num_envs * episode_limit(self.env, self.env_kwargs)
         return self.num_envs * (self.offpolicy.train_interval if offpolicy else self.onpolicy.rollout_len)
 
     @property
@@ -573,6 +589,18 @@ def validate(cfg: Config) -> Config:
     return cfg
 
 
+def episode_limit(env: str, env_kwargs: Mapping[str, Any]) -> int:
+    """The registry env's ``max_steps`` with these keywords (built once per distinct setting)."""
+    return _episode_limit(env, json.dumps(dict(env_kwargs), sort_keys=True, default=repr))
+
+
+@functools.lru_cache(maxsize=64)
+def _episode_limit(env: str, kwargs_json: str) -> int:
+    import envs
+
+    return int(envs.make(env, **json.loads(kwargs_json)).max_steps)
+
+
 def _positive_ints(cfg, keys) -> None:
     for key in keys:
         if getattr(cfg, key) < 1:
@@ -662,7 +690,7 @@ def _validate_onpolicy(cfg: Config) -> None:
     for key in ("num_minibatch", "critic_num_minibatch"):
         if cfg.batch_size % getattr(op, key):
             _fail(key, getattr(op, key), f"must divide the batch num_envs*rollout_len = {cfg.batch_size}")
-    if cfg.recurrent:
+    if cfg.recurrent and spec(cfg.algo).family == "onpolicy":
         _positive_ints(op, ("data_chunk_length",))
         if op.rollout_len % op.data_chunk_length:
             _fail("data_chunk_length", op.data_chunk_length, f"must divide rollout_len={op.rollout_len} (a "
@@ -697,9 +725,10 @@ def _validate_offpolicy(cfg: Config, env) -> None:
                                 + (" (drop --discrete)" if needs == "continuous" else " (add --discrete)"))
     if cfg.pem.mode != "off":
         _fail("pem.mode", cfg.pem.mode, f"{cfg.algo} has no PEM variant: use off")
-    if cfg.recurrent:
-        _fail("recurrent", cfg.recurrent, f"recurrent networks are on-policy only for now (happo, haa2c, hatrpo, "
-                                          f"mappo and their PEM variants); {cfg.algo} is feed-forward (drop it)")
+    if cfg.recurrent and spec(cfg.algo).learner != "qlearning":
+        _fail("recurrent", cfg.recurrent, f"recurrent networks exist for the on-policy family (happo, haa2c, "
+                                          f"hatrpo, mappo and their PEM variants) and ddqn / qmix; {cfg.algo} is "
+                                          f"feed-forward (drop it)")
     if cfg.onpolicy.entropy_measure != "mean":
         _fail("entropy_measure", cfg.onpolicy.entropy_measure, f"measures the on-policy family's entropy term; "
                                                                f"{cfg.algo} has none (use mean)")
@@ -710,7 +739,7 @@ def _validate_offpolicy(cfg: Config, env) -> None:
     if off.replay_batch_size > off.buffer_size:
         _fail("replay_batch_size", off.replay_batch_size, f"must not exceed buffer_size={off.buffer_size}")
     updates = off.update_per_train * off.train_interval
-    if updates % off.policy_freq:
+    if not cfg.recurrent and updates % off.policy_freq:
         _fail("policy_freq", off.policy_freq, f"must divide update_per_train x train_interval = {updates} (the "
                                               f"updates of an iteration come in groups of policy_freq)")
     if not 0 <= off.polyak <= 1:
@@ -735,6 +764,18 @@ def _validate_offpolicy(cfg: Config, env) -> None:
             _fail(key, getattr(q, key), "must lie in [0, 1]")
     _finite(q, ("td_huber_delta", "q_weight_decay", "target_softmax_beta"), strict=False)
     _finite(q, ("mixer_init_scale", "q_adam_eps"), strict=True)
+    if not 0 <= q.td_lambda <= 1:
+        _fail("td_lambda", q.td_lambda, "must lie in [0, 1]")
+    if q.td_lambda and not cfg.recurrent:
+        _fail("td_lambda", q.td_lambda, "needs whole episodes: set recurrent = true (the feed-forward buffer "
+                                        "stores single transitions), or td_lambda = 0")
+    if cfg.recurrent:
+        _positive_ints(q, ("buffer_episodes", "batch_episodes", "episode_updates"))
+        if q.batch_episodes > q.buffer_episodes:
+            _fail("batch_episodes", q.batch_episodes, f"must not exceed buffer_episodes={q.buffer_episodes}")
+        if cfg.num_envs > q.buffer_episodes:
+            _fail("buffer_episodes", q.buffer_episodes, f"must hold at least one iteration's num_envs={cfg.num_envs} "
+                                                        f"episodes")
 
 
 def env_defaults(env: str) -> Dict[str, Any]:

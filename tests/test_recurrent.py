@@ -185,7 +185,7 @@ def test_every_learner_traces_recurrent_on_a_map_with_legal_action_masks(algo, e
     ("mappo", {"critic_num_minibatch": 5}, "critic_num_minibatch=5 is invalid; must divide the recurrent batch's 8"),
     ("happo", {"data_chunk_length": 0}, "data_chunk_length=0 is invalid; must be a positive integer"),
     ("happo", {"recurrent_layers": 0}, "recurrent_layers=0 is invalid; must be a positive integer"),
-    ("matd3", {}, "recurrent=True is invalid; recurrent networks are on-policy only for now"),
+    ("matd3", {}, "recurrent=True is invalid; recurrent networks exist for the on-policy family"),
 ])
 def test_recurrent_config_errors_are_one_line(algo, over, needle):
     with pytest.raises(ConfigError) as e:

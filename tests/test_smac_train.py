@@ -38,7 +38,8 @@ def test_every_discrete_algorithm_resolves_and_the_map_reports_masks(env):
     assert not e.continuous and hasattr(e, "avail_actions")
     for algo in algos_for(False):
         cfg = load_config(env, algo)
-        assert cfg.env == env and cfg.hidden == (64, 64)
+        # HARL's [64, 64] for the on-policy family; PyMARL's one 64-wide layer (before its GRU) for DDQN / QMIX
+        assert cfg.env == env and cfg.hidden == ((64,) if algo in ("ddqn", "qmix") else (64, 64)), algo
 
 
 def test_spread_has_no_per_step_masks_and_its_rollout_carries_none():

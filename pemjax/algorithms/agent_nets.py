@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pemjax.core.networks import PlainMLP, agent_input_mask, with_agent_ids
+from pemjax.core.networks import PlainMLP, RecurrentQ, agent_input_mask, with_agent_ids
 
 
 @dataclass(frozen=True)
@@ -49,6 +49,58 @@ class AgentMLP:
         x = jnp.take(self._input(obs), agent, axis=-2)
         mask = jnp.asarray(self.input_mask)[agent]
         return self.module.apply(params_i, x, jnp.broadcast_to(mask, x.shape))
+
+
+@dataclass(frozen=True)
+class AgentRNN:
+    """``AgentMLP`` for a recurrent network (``RecurrentQ``): the agents' hidden states ``[..., N, L,
+    H]`` travel with their inputs. Sequences are batch-major: ``obs [B, T, N, obs_dim]``, ``h0 [B, N,
+    L, H]``, ``start [B, T]`` (True: the state is zeroed before that step)."""
+    module: RecurrentQ
+    num_agents: int
+    obs_mask: np.ndarray   # [N, obs_dim]
+    shared: bool = False
+
+    @property
+    def input_mask(self) -> np.ndarray:
+        return agent_input_mask(self.obs_mask, self.shared)
+
+    @property
+    def state_shape(self):
+        """One agent's hidden state, ``(layers, hidden[-1])``."""
+        return (self.module.layers, self.module.hidden[-1])
+
+    def initial_state(self, batch: int):
+        return jnp.zeros((batch, self.num_agents) + self.state_shape)
+
+    def init(self, key):
+        dim = self.input_mask.shape[1]
+        args = (jnp.zeros((1, 1, dim)), jnp.ones((dim,), bool), jnp.zeros((1,) + self.state_shape),
+                jnp.zeros((1, 1), bool))
+        if self.shared:
+            return self.module.init(key, *args)
+        return jax.vmap(lambda k: self.module.init(k, *args))(jax.random.split(key, self.num_agents))
+
+    def apply_seq(self, params, obs, h0, start):
+        """Q values of every step, ``[B, T, N, out]``, and the final states ``[B, N, L, H]``."""
+        x = jnp.swapaxes(with_agent_ids(obs, self.num_agents) if self.shared else obs, 0, 1)   # [T, B, N, D]
+        t, b, n, d = x.shape
+        mask = jnp.asarray(self.input_mask)
+        start = jnp.swapaxes(start, 0, 1)                                                       # [T, B]
+        if self.shared:   # agents fold into the batch
+            q, h = self.module.apply(params, x.reshape(t, b * n, d), jnp.broadcast_to(mask, x.shape).reshape(t, b * n, d),
+                                     h0.reshape((b * n,) + h0.shape[2:]),
+                                     jnp.broadcast_to(start[..., None], (t, b, n)).reshape(t, b * n))
+            q, h = q.reshape(t, b, n, -1), h.reshape(h0.shape)
+        else:
+            q, h = jax.vmap(lambda p, xi, m, hi: self.module.apply(p, xi, m, hi, start),
+                            in_axes=(0, 2, 0, 1), out_axes=(2, 1))(params, x, mask, h0)
+        return jnp.swapaxes(q, 0, 1), h
+
+    def step(self, params, obs, h, start):
+        """One step: ``obs [B, N, obs_dim]``, ``h [B, N, L, H]``, ``start [B]`` -> ``(q [B, N, out], h')``."""
+        q, h = self.apply_seq(params, obs[:, None], h, start[:, None])
+        return q[:, 0], h
 
 
 def polyak(target, online, tau: float):

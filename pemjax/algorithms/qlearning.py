@@ -30,6 +30,9 @@ With ``td_huber_delta`` = d > 0 the squared TD error ``e^2`` becomes Huber's: ``
 ``2 d |e| - d^2`` beyond (twice optax's ``huber_loss``, so that it equals the squared error where the
 two agree); 0 (the default) keeps the squared error.
 
+``RecurrentQLearning`` (``recurrent = true``) is the same pair with PyMARL's RNN agent, trained on
+whole episodes with optional TD(lambda) targets (``td_lambda_targets``).
+
 Gradients are clipped to ``max_grad_norm`` before AdamW (``actor_lr`` is the Q networks' rate,
 ``q_adam_eps`` its epsilon, ``q_weight_decay`` its decoupled weight decay; the default 0 is Adam).
 """
@@ -42,8 +45,8 @@ import jax.numpy as jnp
 import optax
 
 from pemjax.core import distributions as D
-from pemjax.algorithms.agent_nets import AgentMLP, polyak
-from pemjax.core.networks import PlainMLP, QMixer
+from pemjax.algorithms.agent_nets import AgentMLP, AgentRNN, polyak
+from pemjax.core.networks import PlainMLP, QMixer, RecurrentQ
 
 
 def td_loss(err, delta):
@@ -97,8 +100,11 @@ class QLearning:
         return cfg.qlearning.epsilon_start + frac * (cfg.qlearning.epsilon_finish - cfg.qlearning.epsilon_start)
 
     def explore(self, key, ls, obs, env_steps, avail=None):
+        return self._epsilon_greedy(key, self.act(ls["params"], obs, avail), env_steps, avail)
+
+    def _epsilon_greedy(self, key, greedy, env_steps, avail):
+        """``greedy`` actions, each replaced by a uniformly random legal one with probability epsilon."""
         k_eps, k_rand = jax.random.split(key)
-        greedy = self.act(ls["params"], obs, avail)
         legal = jnp.broadcast_to(self._legal(avail), greedy.shape + (self.adim,))
         random = jax.random.categorical(k_rand, jnp.where(legal, 0.0, -jnp.inf), axis=-1).astype(jnp.int32)
         explore = jax.random.uniform(k_eps, greedy.shape) < self.epsilon(env_steps)
@@ -114,6 +120,19 @@ class QLearning:
     def _chosen(self, q_all, actions):
         return jnp.take_along_axis(q_all, actions[..., None].astype(jnp.int32), axis=-1)[..., 0]
 
+    def _next_value(self, online_next, target_next, legal):
+        """Each agent's next-state value in the target, ``[..., N]`` from ``[..., N, A]``: the target
+        value of the online argmax over the legal actions (double Q), or with ``target_softmax_beta``
+        > 0 the softmax expectation of the target values under the online ones."""
+        a_next = jnp.argmax(D.masked_logits(online_next, legal), axis=-1)
+        q_next = self._chosen(target_next, a_next)
+        beta = self.cfg.qlearning.target_softmax_beta
+        if isinstance(beta, jax.Array) or beta > 0:   # traced in a sweep: a select
+            w = jax.nn.softmax(jnp.where(legal, beta * online_next, -jnp.inf), axis=-1)
+            soft = jnp.sum(jnp.where(legal, w * target_next, 0.0), axis=-1)
+            q_next = jnp.where(beta > 0, soft, q_next)
+        return q_next
+
     def update(self, key, ls, batches):
         del key
         cfg = self.cfg
@@ -123,13 +142,7 @@ class QLearning:
         legal = self._legal(batch.get("next_avail"))
         online_next = self.q_net.apply_all(ls["params"]["q"], batch["next_obs"])                   # [B, N, A]
         target_next = self.q_net.apply_all(target["q"], batch["next_obs"])
-        a_next = jnp.argmax(D.masked_logits(online_next, legal), axis=-1)
-        q_next = self._chosen(target_next, a_next)                                                # [B, N]
-        beta = cfg.qlearning.target_softmax_beta
-        if isinstance(beta, jax.Array) or beta > 0:   # traced in a sweep: a select
-            w = jax.nn.softmax(jnp.where(legal, beta * online_next, -jnp.inf), axis=-1)
-            soft = jnp.sum(jnp.where(legal, w * target_next, 0.0), axis=-1)
-            q_next = jnp.where(beta > 0, soft, q_next)
+        q_next = self._next_value(online_next, target_next, legal)                                # [B, N]
         not_done = 1.0 - batch["terminated"]
 
         if self.mix:
@@ -144,14 +157,19 @@ class QLearning:
             return jnp.mean(td_loss(q - y, cfg.qlearning.td_huber_delta)), (q_i, q)
 
         (l, (q_i, q)), g = jax.value_and_grad(loss, has_aux=True)(ls["params"])
-        updates, opt = self.tx.update(g, ls["opt"], ls["params"])
-        params = optax.apply_updates(ls["params"], updates)
         met = {"q_loss": l, "q_grad_norm": optax.tree_utils.tree_norm(g), "q_taken": jnp.mean(q_i),
                "td_target": jnp.mean(y)}
         if self.mix:
             # dQ_tot/dQ_i at the batch's values (each Q_tot[b] depends on its own row q_i[b] only)
             _, pull = jax.vjp(lambda qq: self.mixed(ls["params"].get("mixer"), qq, batch["gs"]), q_i)
             met.update(q_tot=jnp.mean(q), mixer_gain=jnp.mean(pull(jnp.ones_like(q))[0]))
+        return self._apply(ls, g), met
+
+    def _apply(self, ls, g):
+        """One AdamW step on the gradient ``g``, then the targets' update (polyak or a hard copy)."""
+        cfg, target = self.cfg, ls["target"]
+        updates, opt = self.tx.update(g, ls["opt"], ls["params"])
+        params = optax.apply_updates(ls["params"], updates)
         new = {"params": params, "opt": opt}
         if cfg.qlearning.target_update_every > 0:
             count = ls["updates"] + 1
@@ -160,7 +178,100 @@ class QLearning:
             new["updates"] = count
         else:
             new["target"] = polyak(target, params, cfg.offpolicy.polyak)
-        return new, met
+        return new
 
     def export(self, ls) -> Dict[str, Any]:
         return {"actor": ls["params"]}
+
+
+def td_lambda_targets(reward, not_done, q_next, filled, gamma, lam):
+    """TD(lambda) targets along an episode (time on axis 1): ``y_t = r_t + gamma (1 - terminated_t)
+    ((1 - lam) Q'_{t+1} + lam G_{t+1})``, ``G_{t+1} = y_{t+1}`` while step ``t + 1`` is part of the
+    episode (``filled``), else ``Q'_{t+1}`` (an episode cut by the time limit bootstraps there).
+    ``lam = 0``: the one-step targets ``r_t + gamma (1 - terminated_t) Q'_{t+1}``; ``lam = 1``: the
+    discounted return to the episode's end (plus the bootstrap of a truncated one).
+    ``reward``, ``not_done``, ``filled`` ``[B, T]``; ``q_next [B, T, ...]`` (``Q'_{t+1}``: the
+    next-state value of step ``t``, per agent or mixed)."""
+    grow = lambda v: v.reshape(v.shape + (1,) * (q_next.ndim - v.ndim))
+    filled_next = jnp.concatenate([filled[:, 1:], jnp.zeros_like(filled[:, :1])], axis=1)
+    xs = tuple(jnp.swapaxes(v, 0, 1) for v in (grow(reward), grow(not_done), q_next, grow(filled_next)))
+
+    def back(g_next, x):
+        r, nd, qn, fn = x
+        g = r + gamma * nd * ((1.0 - lam) * qn + lam * jnp.where(fn > 0, g_next, qn))
+        return g, g
+
+    _, y = jax.lax.scan(back, jnp.zeros_like(q_next[:, -1]), xs, reverse=True)
+    return jnp.swapaxes(y, 0, 1)
+
+
+class RecurrentQLearning(QLearning):
+    """DDQN / QMIX with PyMARL's RNN agent (``recurrent = true``): ``fc -> GRU -> fc`` Q networks
+    (``pemjax.core.networks.RecurrentQ``; shared with the agent id appended, or one per agent),
+    trained on whole episodes (``[B, T + 1]`` observations, ``T`` = the env's ``max_steps``, steps
+    past an episode's end masked by ``filled``). The Q values of every step come from one pass of
+    the online (and of the target) network over the episode from a zero state; the targets are the
+    double-Q next values (or their softmax form), mixed by the target mixer for QMIX, turned into
+    TD(``td_lambda``) targets (``td_lambda_targets``; 0 = one-step); the loss is the TD loss
+    averaged over the filled steps (and the agents, for DDQN). Acting carries each env's and
+    agent's hidden state ``[E, N, L, H]`` through the episode."""
+
+    def __init__(self, cfg, env, mix: bool):
+        super().__init__(cfg, env, mix)
+        self.q_net = AgentRNN(RecurrentQ(tuple(cfg.hidden), self.adim, cfg.activation, cfg.layer_norm,
+                                         cfg.recurrent_layers), self.n, env.obs_mask,
+                              shared=cfg.qlearning.share_q_params)
+
+    # ---- acting --------------------------------------------------------------------------------
+    def initial_state(self, batch: int):
+        return self.q_net.initial_state(batch)
+
+    def act_step(self, params, obs, h, start, avail=None):
+        """Greedy legal actions ``[E, N]`` and the new hidden states."""
+        q, h = self.q_net.step(params["q"], obs, h, start)
+        return jnp.argmax(D.masked_logits(q, self._legal(avail)), axis=-1).astype(jnp.int32), h
+
+    def explore_step(self, key, ls, obs, h, start, env_steps, avail=None):
+        greedy, h = self.act_step(ls["params"], obs, h, start, avail)
+        return self._epsilon_greedy(key, greedy, env_steps, avail), h
+
+    def act(self, params, obs, avail=None):
+        raise TypeError("a recurrent Q network acts with its hidden state: use act_step")
+
+    # ---- learning --------------------------------------------------------------------------------
+    def update(self, key, ls, batches):
+        del key
+        cfg = self.cfg
+        ep = jax.tree_util.tree_map(lambda v: v[0], batches)      # one batch of episodes per update
+        b, t1 = ep["obs"].shape[:2]
+        h0, start = self.q_net.initial_state(b), jnp.zeros((b, t1), bool)   # every episode from a zero state
+        legal_next = self._legal(ep["avail"][:, 1:] if "avail" in ep else None)
+        target_all, _ = self.q_net.apply_seq(ls["target"]["q"], ep["obs"], h0, start)         # [B, T+1, N, A]
+        filled, not_done = ep["filled"], 1.0 - ep["terminated"]
+        lam = cfg.qlearning.td_lambda
+
+        def loss(params):
+            q_all, _ = self.q_net.apply_seq(params["q"], ep["obs"], h0, start)
+            q_next = self._next_value(jax.lax.stop_gradient(q_all[:, 1:]), target_all[:, 1:], legal_next)   # [B, T, N]
+            q_i = self._chosen(q_all[:, :-1], ep["action"])                                             # [B, T, N]
+            if self.mix:
+                q_next = self.mixed(ls["target"].get("mixer"), q_next, ep["gs"][:, 1:])                 # [B, T]
+                q = self.mixed(params.get("mixer"), q_i, ep["gs"][:, :-1])
+                w = filled
+            else:
+                q, w = q_i, jnp.broadcast_to(filled[..., None], q_i.shape)
+            y = jax.lax.stop_gradient(td_lambda_targets(ep["reward"], not_done, q_next, filled, cfg.gamma, lam))
+            err = td_loss(q - y, cfg.qlearning.td_huber_delta)
+            return jnp.sum(w * err) / jnp.maximum(jnp.sum(w), 1.0), (q_i, q, y)
+
+        (l, (q_i, q, y)), g = jax.value_and_grad(loss, has_aux=True)(ls["params"])
+        steps = jnp.maximum(jnp.sum(filled), 1.0)
+        masked_mean = lambda v: jnp.sum(v * filled.reshape(filled.shape + (1,) * (v.ndim - 2))) / (
+            steps * (v.size // filled.size))
+        met = {"q_loss": l, "q_grad_norm": optax.tree_utils.tree_norm(g), "q_taken": masked_mean(q_i),
+               "td_target": masked_mean(y)}
+        if self.mix:
+            gs = ep["gs"][:, :-1]
+            _, pull = jax.vjp(lambda qq: self.mixed(ls["params"].get("mixer"), qq, gs), q_i)
+            met.update(q_tot=masked_mean(q), mixer_gain=masked_mean(pull(jnp.ones_like(q))[0]))
+        return self._apply(ls, g), met

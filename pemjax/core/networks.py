@@ -108,9 +108,11 @@ def gru_cell(w_i, w_h, b_i, b_h, x, h):
 class GRUStack(nn.Module):
     """``layers`` stacked GRU cells over time (HARL's ``RNNLayer``: orthogonal weights, zero
     biases), the state zeroed wherever an episode starts, then a LayerNorm on the top layer's
-    output. Time-major: ``x [T, B, F]``, ``h0 [B, L, H]``, ``start [T, B]`` -> ``(y [T, B, H], h_T)``."""
+    output (``out_norm``; PyMARL's RNN agent has none). Time-major: ``x [T, B, F]``, ``h0 [B, L, H]``,
+    ``start [T, B]`` -> ``(y [T, B, H], h_T)``."""
     features: int
     layers: int = 1
+    out_norm: bool = True
 
     @nn.compact
     def __call__(self, x, h0, start):
@@ -133,7 +135,7 @@ class GRUStack(nn.Module):
             return jnp.stack(new, axis=-2), y
 
         h_t, ys = jax.lax.scan(step, h0, (x, start))
-        return nn.LayerNorm(epsilon=1e-5)(ys), h_t
+        return (nn.LayerNorm(epsilon=1e-5)(ys) if self.out_norm else ys), h_t
 
 
 class Actor(nn.Module):
@@ -291,6 +293,26 @@ class PlainMLP(nn.Module):
         for h in self.hidden:
             x = _ACT[self.activation](nn.Dense(h, kernel_init=torch_linear_init())(x))
         return nn.Dense(self.out, kernel_init=torch_linear_init())(x)
+
+
+class RecurrentQ(nn.Module):
+    """PyMARL's RNN agent: ``Dense -> activation`` per hidden layer (the first is PyMARL's ``fc1``),
+    ``layers`` GRU cells of width ``hidden[-1]`` (``GRUStack`` without its output LayerNorm), a
+    ``Dense(out)`` head of Q values; the input masked as ``PlainMLP``'s. Time-major as ``GRUStack``:
+    ``(x [T, B, D], mask, h0 [B, L, H], start [T, B]) -> (q [T, B, out], h_T)``."""
+    hidden: Sequence[int]
+    out: int
+    activation: str = "relu"
+    layer_norm: bool = False
+    layers: int = 1
+
+    @nn.compact
+    def __call__(self, x, mask, h0, start):
+        x = MaskedLayerNorm()(x, mask) if self.layer_norm else jnp.where(mask, x, 0.0)
+        for h in self.hidden:
+            x = _ACT[self.activation](nn.Dense(h, kernel_init=torch_linear_init())(x))
+        y, h_t = GRUStack(self.hidden[-1], self.layers, out_norm=False)(x, h0, start)
+        return nn.Dense(self.out, kernel_init=torch_linear_init())(y), h_t
 
 
 class QMixer(nn.Module):
