@@ -178,18 +178,32 @@ def measure_throughput(config_name: str, algo: str, seeds: int, iters: int, min_
     train = make_train(cfg)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     ids = jnp.arange(seeds)
-    t0 = time.perf_counter()
-    compiled = jax.jit(jax.vmap(train)).lower(keys, ids).compile()
-    compile_s = time.perf_counter() - t0
     what = f"{config_name}/{algo} x{seeds}"
+    fill = prefill_iterations(cfg)
+    if fill:   # time calls that continue from a state whose buffer already holds a batch
+        engine = train.engine
+        filled = jax.jit(jax.vmap(engine.chunk(0, fill)))
+        with Watchdog(HANG_TIMEOUT[0], what + " prefill call"):
+            start = jax.block_until_ready(filled(jax.vmap(engine.init)(keys), ids)[0])   # untimed
+        cont = jax.vmap(engine.chunk(*divmod(cfg.num_iterations, engine.every)))
+        run = lambda st, i: dict(zip(("state", "metrics", "eval"), cont(st, i)))
+        t0 = time.perf_counter()
+        compiled = jax.jit(run).lower(start, ids).compile()
+        compile_s = time.perf_counter() - t0
+        call = lambda k: compiled(start, ids)
+    else:
+        t0 = time.perf_counter()
+        compiled = jax.jit(jax.vmap(train)).lower(keys, ids).compile()
+        compile_s = time.perf_counter() - t0
+        call = lambda k: compiled(k, ids)
     with Watchdog(HANG_TIMEOUT[0], what + " warm-up call"):
-        out = jax.block_until_ready(compiled(keys, ids))  # untimed
+        out = jax.block_until_ready(call(keys))  # untimed
     times: List[float] = []
     while not times or sum(times) < min_seconds:
         keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(1), len(times)), seeds)
         with Watchdog(HANG_TIMEOUT[0], what + " timed call"):
             t0 = time.perf_counter()
-            out = jax.block_until_ready(compiled(keys, ids))
+            out = jax.block_until_ready(call(keys))
             times.append(time.perf_counter() - t0)
     loss = SPECS[algo].loss_key   # the loss whose finiteness the timed runs must keep
     if not np.all(np.isfinite(np.asarray(out["metrics"][loss]))):
@@ -205,10 +219,27 @@ def measure_throughput(config_name: str, algo: str, seeds: int, iters: int, min_
     if algo in OFFPOLICY_ALGOS:   # gradient updates (critic step + its share of delayed actor steps), all seeds
         if not np.all(np.asarray(out["metrics"]["updating"]) == 1):
             raise RuntimeError(f"{config_name}/{algo}: an iteration skipped its updates during the benchmark")
-        updates_per_call = cfg.num_iterations * cfg.offpolicy.update_per_train * cfg.offpolicy.train_interval * seeds
-        res.update({"updates_per_s": updates_per_call * len(times) / total,
-                    "replay_batch": cfg.offpolicy.replay_batch_size})
+        per_iter = (cfg.qlearning.episode_updates if cfg.recurrent
+                    else cfg.offpolicy.update_per_train * cfg.offpolicy.train_interval)
+        res.update({"updates_per_s": cfg.num_iterations * per_iter * seeds * len(times) / total,
+                    "replay_batch": (f"{cfg.qlearning.batch_episodes} episodes" if cfg.recurrent
+                                     else cfg.offpolicy.replay_batch_size),
+                    "prefill_iterations": fill})
     return res
+
+
+def prefill_iterations(cfg) -> int:
+    """Untimed iterations an off-policy run needs before its every iteration updates (the warm-up
+    and one batch in the buffer); 0 when the first iteration already does (then a timed call is a
+    whole run from its initial state)."""
+    if SPECS[cfg.algo].family != "offpolicy":
+        return 0
+    off, q = cfg.offpolicy, cfg.qlearning
+    # an iteration updates once the steps before it reach warmup_steps and the buffer holds a batch
+    need_batch = (math.ceil(q.batch_episodes / cfg.num_envs) if cfg.recurrent
+                  else math.ceil(off.replay_batch_size / cfg.iteration_steps)) - 1
+    need_warmup = math.ceil(off.warmup_steps / cfg.iteration_steps)
+    return max(need_batch, need_warmup, 0)
 
 
 def peer_for(config_name: str, seeds: int) -> Optional[str]:
