@@ -4,7 +4,8 @@
 not the paper's number for number), discrete actions with per-step legal-action masks, HARL's
 SMACv2 algorithm settings (``pemjax/configs/smac.toml``: clip 0.2, 5 epochs of 1 minibatch, entropy
 0.01, gamma 0.99, lambda 0.95, Adam 5e-4, [64, 64] ReLU; an MLP where HARL uses a GRU, or with
-``--recurrent`` HARL's GRU networks and rollouts, ``experiments/smac_recurrent.toml``), ``--seeds``
+``--recurrent`` HARL's GRU networks and rollouts, ``experiments/smac_recurrent.toml``; with
+``--algos qmix`` / ``ddqn`` recurrent QMIX / DDQN under the map file's PyMARL settings), ``--seeds``
 seeds trained at once per (map, algo) cell. After every cell the JSON, the tables and the figure are
 rewritten, so a study cut short keeps its finished cells and ``--resume`` continues it.
 
@@ -41,6 +42,7 @@ if __name__ == "__main__":
 
 from pemjax.host.atomic import write_json  # noqa: E402
 from pemjax.cli.util import OneLineParser, failer  # noqa: E402
+from pemjax.algorithms import spec  # noqa: E402
 from pemjax.config import load_config  # noqa: E402
 from pemjax.analysis.stats import mean_ci95  # noqa: E402
 
@@ -88,8 +90,14 @@ def recurrent_settings() -> Dict[str, Any]:
 
 def config_for(env: str, algo: str, steps: int, seeds: int, recurrent: bool = False):
     # HARL's SMACv2 settings are the env files' defaults; only the budget and seeds are set here
-    # (and, --recurrent, HARL's recurrent settings)
-    extra = recurrent_settings() if recurrent else {}
+    # (and, --recurrent, HARL's recurrent settings; DDQN / QMIX only switch to their recurrent form,
+    # the map file's [algo.qmix] / [algo.ddqn] tables holding PyMARL's settings)
+    if not recurrent:
+        extra = {}
+    elif spec(algo).family == "offpolicy":
+        extra = {"recurrent": True}
+    else:
+        extra = recurrent_settings()
     return load_config(env, algo, {**extra, "total_steps": steps, "seeds": seeds})
 
 

@@ -146,6 +146,10 @@ def test_stored_episodes_are_what_the_environment_did(early):
         assert m["episodes"] == 4 and m["episode_length"] == lengths[4 * k:4 * k + 4].mean()
         np.testing.assert_allclose(m["train_return"], np.mean([2 * n * (n + 1) / 2 for n in lengths[4 * k:4 * k + 4]]))
     assert fam.steps_per_iteration == 4 * 5 and [m["updating"] for m in mets] == [1.0] * 3
+    # the steps really taken (epsilon's clock): the episodes' lengths, the padding not counted
+    assert [int(m["steps_taken"]) for m in mets] == np.cumsum([lengths[4 * k:4 * k + 4].sum() for k in range(3)]).tolist()
+    assert int(st.steps_taken) == lengths.sum() < 3 * 4 * 5
+    assert mets[-1]["epsilon"] == pytest.approx(1.0 - 0.95 * lengths.sum() / 100)
 
 
 def test_the_update_loss_equals_a_per_episode_loop(early):
@@ -204,7 +208,7 @@ def test_recurrent_q_learning_is_deterministic_and_keeps_to_legal_actions(algo="
     from pemjax.train import make_train
 
     cfg = load_config("terran_5v5", algo, {**TINY, "env_kwargs": {"max_steps": 30}, "total_steps": 360,
-                                           "warmup_steps": 120, "td_lambda": 0.5})
+                                           "warmup_steps": 1, "td_lambda": 0.5})
     train = jax.jit(jax.vmap(make_train(cfg)))
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     out, again = train(keys), train(keys)
@@ -212,7 +216,7 @@ def test_recurrent_q_learning_is_deterministic_and_keeps_to_legal_actions(algo="
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     met = jax.device_get(out["metrics"])
     np.testing.assert_array_equal(met["env_steps"][0], 120 * np.arange(1, 4))
-    np.testing.assert_array_equal(met["updating"][0], [0, 1, 1])
+    np.testing.assert_array_equal(met["updating"], [[0, 1, 1]] * 2)   # the warm-up: the first iteration
     assert np.all(np.isfinite(met["q_loss"])) and np.all(met["q_loss"][:, 1:] > 0)
     assert np.all(met["episode_length"] <= 30) and np.all(met["episode_length"] > 0)
     ep = jax.device_get(jax.tree_util.tree_map(lambda v: v[:, 0], out["state"].buffer.experience))
@@ -271,6 +275,23 @@ def test_recurrent_qmix_resumes_bitwise_and_exports_a_policy_with_its_state(tmp_
     params = jax.tree_util.tree_map(lambda x: x[1], res["output"]["state"].learner["params"]["q"])
     q, _ = learner.q_net.apply_seq(params, jnp.stack(seen)[None], learner.initial_state(1), jnp.zeros((1, 4), bool))
     np.testing.assert_array_equal(np.stack(actions), np.asarray(jnp.argmax(q[0], -1)))
+
+
+@pytest.mark.integration   # two compiles of a whole run
+def test_a_recurrent_qmix_sweep_point_equals_a_separate_run_with_that_value():
+    """``td_lambda`` swept (traced, one compile for both points) against a run with the last point's
+    value baked in: the same metrics; the two points train differently."""
+    from pemjax.train import make_train
+
+    cfg = load_config("memory_cue", "qmix", {**TINY, "total_steps": 160, "sweep": {"td_lambda": [0.0, 0.8]}})
+    train = make_train(cfg)
+    out = jax.jit(jax.vmap(train))(jnp.tile(jax.random.PRNGKey(0)[None], (2, 1)), jnp.zeros(2, jnp.int32),
+                                   train.engine.hparams())
+    alone = jax.jit(make_train(cfg.at_point(cfg.sweep_points()[1])))(jax.random.PRNGKey(0))
+    for k, v in alone["metrics"].items():
+        np.testing.assert_allclose(np.asarray(out["metrics"][k])[1], np.asarray(v), rtol=1e-4, atol=1e-5, err_msg=k)
+    losses = np.asarray(out["metrics"]["q_loss"])[:, -1]
+    assert losses[0] != losses[1]
 
 
 # ---- learning: a task only a memory solves -------------------------------------------------------

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,8 +17,9 @@ from pemjax.core.networks import PlainMLP, RecurrentQ, agent_input_mask, with_ag
 
 
 @dataclass(frozen=True)
-class AgentMLP:
-    module: PlainMLP
+class _AgentNets:
+    """What both per-agent wrappers share: the network, the agents, their masks, sharing."""
+    module: nn.Module
     num_agents: int
     obs_mask: np.ndarray   # [N, obs_dim]
     shared: bool = False
@@ -28,6 +30,11 @@ class AgentMLP:
 
     def _input(self, obs):
         return with_agent_ids(obs, self.num_agents) if self.shared else obs
+
+
+@dataclass(frozen=True)
+class AgentMLP(_AgentNets):
+    module: PlainMLP
 
     def init(self, key):
         dim = self.input_mask.shape[1]
@@ -52,18 +59,11 @@ class AgentMLP:
 
 
 @dataclass(frozen=True)
-class AgentRNN:
+class AgentRNN(_AgentNets):
     """``AgentMLP`` for a recurrent network (``RecurrentQ``): the agents' hidden states ``[..., N, L,
     H]`` travel with their inputs. Sequences are batch-major: ``obs [B, T, N, obs_dim]``, ``h0 [B, N,
     L, H]``, ``start [B, T]`` (True: the state is zeroed before that step)."""
     module: RecurrentQ
-    num_agents: int
-    obs_mask: np.ndarray   # [N, obs_dim]
-    shared: bool = False
-
-    @property
-    def input_mask(self) -> np.ndarray:
-        return agent_input_mask(self.obs_mask, self.shared)
 
     @property
     def state_shape(self):
@@ -83,7 +83,7 @@ class AgentRNN:
 
     def apply_seq(self, params, obs, h0, start):
         """Q values of every step, ``[B, T, N, out]``, and the final states ``[B, N, L, H]``."""
-        x = jnp.swapaxes(with_agent_ids(obs, self.num_agents) if self.shared else obs, 0, 1)   # [T, B, N, D]
+        x = jnp.swapaxes(self._input(obs), 0, 1)                                                # [T, B, N, D]
         t, b, n, d = x.shape
         mask = jnp.asarray(self.input_mask)
         start = jnp.swapaxes(start, 0, 1)                                                       # [T, B]

@@ -62,6 +62,15 @@ class OffPolicyState:
     iteration: jax.Array
 
 
+@flax.struct.dataclass
+class EpisodeOffPolicyState(OffPolicyState):
+    """A recurrent DDQN / QMIX run's state: ``OffPolicyState`` plus the env steps its episodes have
+    really taken (``steps_taken``, int32; the padding after an episode's end not counted), which
+    epsilon's schedule and the warm-up follow, as PyMARL's ``t_env`` (a separate class, so that
+    feed-forward checkpoints keep their exact tree)."""
+    steps_taken: jax.Array
+
+
 class OffPolicy:
     def __init__(self, cfg: "Config", env):
         self.cfg, self.env = cfg, env
@@ -113,8 +122,11 @@ class OffPolicy:
         k_learn, k_env, key = jax.random.split(key, 3)
         obs, env_state = jax.vmap(self.env.reset)(jax.random.split(k_env, self.cfg.num_envs))
         item = self.episode_like() if self.recurrent else self.transition_like()
-        return OffPolicyState(learner=self.learner.init(k_learn), buffer=self.buffer.init(item),
-                              env_state=env_state, obs=obs, key=key, iteration=jnp.zeros((), jnp.int32))
+        st = dict(learner=self.learner.init(k_learn), buffer=self.buffer.init(item), env_state=env_state, obs=obs,
+                  key=key, iteration=jnp.zeros((), jnp.int32))
+        if self.recurrent:
+            return EpisodeOffPolicyState(**st, steps_taken=jnp.zeros((), jnp.int32))
+        return OffPolicyState(**st)
 
     def _ends(self, term, trunc):
         """The stored ``terminated`` flag: the episode ended without a bootstrap (by termination, or
@@ -174,7 +186,18 @@ class OffPolicy:
         # updates, once warm-up is over and the buffer can fill a batch (the same for every seed of a
         # run; under vmap the branch is a select, so the skipped updates are computed and dropped)
         # HARL's order: warm-up steps first, then one train_interval of exploring steps, then updates
-        env_steps = steps0 + self.steps_per_iteration
+        steps0 = st.iteration * self.steps_per_iteration
+        ls, metrics = self._learn(st, buffer, k_upd, done, ep_ret, cfg.offpolicy.buffer_size, steps0,
+                                  steps0 + self.steps_per_iteration)
+        return OffPolicyState(learner=ls, buffer=buffer, env_state=env_state, obs=obs, key=key,
+                              iteration=st.iteration + 1), metrics
+
+    def _learn(self, st: OffPolicyState, buffer, key, done, ep_ret, capacity: int, steps0, env_steps):
+        """The iteration's updates on ``buffer`` (once the ``steps0`` env steps before the iteration
+        reach the warm-up and the buffer can fill a batch) and its metrics: the learner's (means over
+        the updates), the episodes that ended (``done``, ``ep_ret``), ``updating``, the buffer's fill
+        (of ``capacity`` items) and epsilon (at ``env_steps``, the steps after the iteration)."""
+        cfg, learner = self.cfg, self.learner
         ready = jnp.logical_and(steps0 >= cfg.offpolicy.warmup_steps, self.buffer.can_sample(buffer))
 
         def group(ls, k):
@@ -185,18 +208,17 @@ class OffPolicy:
             return learner.update(k_learn, ls, batches)
 
         with jax.named_scope("updates"):
-            new_ls, met = jax.lax.scan(group, st.learner, jax.random.split(k_upd, self.groups))
+            new_ls, met = jax.lax.scan(group, st.learner, jax.random.split(key, self.groups))
         ls = jax.tree_util.tree_map(lambda new, old: jnp.where(ready, new, old), new_ls, st.learner)
         met = {k: jnp.where(ready, jnp.mean(v), 0.0) for k, v in met.items()}
         n = jnp.sum(done)
         metrics = {**met, "episodes": n,
                    "train_return": jnp.where(n > 0, jnp.sum(jnp.where(done, ep_ret, 0.0)) / jnp.maximum(n, 1), jnp.nan),
                    "updating": ready.astype(jnp.float32),
-                   "buffer_fill": jnp.where(buffer.is_full, 1.0, buffer.current_index / cfg.offpolicy.buffer_size)}
+                   "buffer_fill": jnp.where(buffer.is_full, 1.0, buffer.current_index / capacity)}
         if isinstance(learner, QLearning):
             metrics["epsilon"] = learner.epsilon(env_steps)
-        return OffPolicyState(learner=ls, buffer=buffer, env_state=env_state, obs=obs, key=key,
-                              iteration=st.iteration + 1), metrics
+        return ls, metrics
 
     def _episodes(self, st: OffPolicyState):
         """A recurrent DDQN / QMIX iteration, PyMARL's episode runner: every env starts a fresh
@@ -209,16 +231,15 @@ class OffPolicy:
         cfg, env, learner = self.cfg, self.env, self.learner
         e = cfg.num_envs
         key, k_reset, k_roll, k_upd = jax.random.split(st.key, 4)
-        steps0 = st.iteration * self.steps_per_iteration
+        steps0 = st.steps_taken   # the steps really taken before (epsilon and the warm-up follow them)
         step_env, global_state = jax.vmap(env.step), jax.vmap(env.global_state)
         obs0, env_state0 = jax.vmap(env.reset)(jax.random.split(k_reset, e))
         h0 = learner.initial_state(e)
 
         def env_step(carry, xs):
-            env_state, obs, h, alive = carry
-            t, k = xs
+            env_state, obs, h, alive, now = carry
+            k = xs
             k_act, k_rand, k_env = jax.random.split(k, 3)
-            now = steps0 + t * e
             avail = self._avail(env_state)
             kw = {} if avail is None else {"avail": avail}
             random = self._random(k_rand, avail)
@@ -235,12 +256,12 @@ class OffPolicy:
                 rec["avail"], rec["next_avail"] = avail, info["final_avail"]
             ended = jnp.logical_and(alive, info["episode_done"])
             stats = (ended, info["episode_team_return"])
-            return (env_state, next_obs, h, jnp.logical_and(alive, ~info["episode_done"])), (rec, stats)
+            now = now + jnp.sum(alive).astype(jnp.int32)
+            return (env_state, next_obs, h, jnp.logical_and(alive, ~info["episode_done"]), now), (rec, stats)
 
-        xs = (jnp.arange(env.max_steps), jax.random.split(k_roll, env.max_steps))
         with jax.named_scope("collect"):
-            (env_state, obs, _, _), (rec, (done, ep_ret)) = jax.lax.scan(
-                env_step, (env_state0, obs0, h0, jnp.ones((e,), bool)), xs)
+            (env_state, obs, _, _, taken), (rec, (done, ep_ret)) = jax.lax.scan(
+                env_step, (env_state0, obs0, h0, jnp.ones((e,), bool), steps0), jax.random.split(k_roll, env.max_steps))
         # [T, E, ...] -> episodes [E, T(+1), ...]: observation t + 1 is the one step t reached
         ep = lambda first, nxt: jnp.swapaxes(jnp.concatenate([first[None], nxt], axis=0), 0, 1)
         episodes = {"obs": ep(rec["obs"][0], rec["next_obs"]), "gs": ep(rec["gs"][0], rec["next_gs"]),
@@ -248,29 +269,10 @@ class OffPolicy:
         if self.dynamic_avail:
             episodes["avail"] = ep(rec["avail"][0], rec["next_avail"])
         buffer = self.buffer.add(st.buffer, episodes)
-
-        env_steps = steps0 + self.steps_per_iteration
-        ready = jnp.logical_and(steps0 >= cfg.offpolicy.warmup_steps, self.buffer.can_sample(buffer))
-
-        def group(ls, k):
-            k_sample, k_learn = jax.random.split(k)
-            with jax.named_scope("sample"):
-                batches = jax.vmap(lambda kk: self.buffer.sample(buffer, kk).experience)(jax.random.split(k_sample, 1))
-            return learner.update(k_learn, ls, batches)
-
-        with jax.named_scope("updates"):
-            new_ls, met = jax.lax.scan(group, st.learner, jax.random.split(k_upd, self.groups))
-        ls = jax.tree_util.tree_map(lambda new, old: jnp.where(ready, new, old), new_ls, st.learner)
-        met = {k: jnp.where(ready, jnp.mean(v), 0.0) for k, v in met.items()}
-        n = jnp.sum(done)
-        metrics = {**met, "episodes": n,
-                   "train_return": jnp.where(n > 0, jnp.sum(jnp.where(done, ep_ret, 0.0)) / jnp.maximum(n, 1), jnp.nan),
-                   "episode_length": jnp.mean(jnp.sum(episodes["filled"], axis=1)),
-                   "updating": ready.astype(jnp.float32),
-                   "buffer_fill": jnp.where(buffer.is_full, 1.0, buffer.current_index / cfg.qlearning.buffer_episodes),
-                   "epsilon": learner.epsilon(env_steps)}
-        return OffPolicyState(learner=ls, buffer=buffer, env_state=env_state, obs=obs, key=key,
-                              iteration=st.iteration + 1), metrics
+        ls, metrics = self._learn(st, buffer, k_upd, done, ep_ret, cfg.qlearning.buffer_episodes, steps0, taken)
+        metrics.update(episode_length=jnp.mean(jnp.sum(episodes["filled"], axis=1)), steps_taken=taken)
+        return EpisodeOffPolicyState(learner=ls, buffer=buffer, env_state=env_state, obs=obs, key=key,
+                                     iteration=st.iteration + 1, steps_taken=taken), metrics
 
     def policy_state(self, batch: int):
         """A recurrent run's zero hidden states for ``batch`` environments, ``[batch, N, L, H]``; None
