@@ -66,18 +66,19 @@ def test_rnn_agent_steps_equal_its_sequence_pass_and_ignore_padding(shared):
     params = net.init(jax.random.PRNGKey(0))
     obs = jax.random.normal(jax.random.PRNGKey(1), (3, 7, 2, 5)) * mask
     start = jnp.zeros((3, 7), bool).at[1, 4].set(True)
-    q, h_t = net.apply_seq(params, obs, net.initial_state(3), start)
+    seq, step = jax.jit(net.apply_seq), jax.jit(net.step)
+    q, h_t = seq(params, obs, net.initial_state(3), start)
     assert q.shape == (3, 7, 2, 4) and h_t.shape == (3, 2, 2, 6)
     h, steps = net.initial_state(3), []
     for t in range(7):
-        qt, h = net.step(params, obs[:, t], h, start[:, t])
+        qt, h = step(params, obs[:, t], h, start[:, t])
         steps.append(qt)
     np.testing.assert_allclose(np.stack(steps, 1), q, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(h, h_t, rtol=1e-5, atol=1e-6)
-    fresh, _ = net.apply_seq(params, obs[1:2, 4:], net.initial_state(1), jnp.zeros((1, 3), bool))
+    fresh, _ = jax.jit(net.apply_seq)(params, obs[1:2, 4:], net.initial_state(1), jnp.zeros((1, 3), bool))
     np.testing.assert_allclose(q[1:2, 4:], fresh, rtol=1e-5, atol=1e-6)
     garbage = jnp.where(mask, obs, 1e3 * jax.random.normal(jax.random.PRNGKey(2), obs.shape))
-    np.testing.assert_allclose(net.apply_seq(params, garbage, net.initial_state(3), start)[0], q, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(seq(params, garbage, net.initial_state(3), start)[0], q, rtol=1e-5, atol=1e-6)
 
 
 # ---- TD(lambda) -----------------------------------------------------------------------------------
@@ -167,10 +168,12 @@ def test_the_update_loss_equals_a_per_episode_loop(early):
     ep = jax.device_get(ep)
     b, t1 = ep["obs"].shape[:2]
 
+    step = jax.jit(learner.q_net.step)
+
     def q_steps(p):
         h, out = learner.q_net.initial_state(b), []
         for t in range(t1):
-            q, h = learner.q_net.step(p, ep["obs"][:, t], h, jnp.zeros((b,), bool))
+            q, h = step(p, ep["obs"][:, t], h, jnp.zeros((b,), bool))
             out.append(np.asarray(q, np.float64))
         return np.stack(out, 1)                                                          # [B, T+1, N, A]
 
@@ -201,6 +204,7 @@ def test_the_update_loss_equals_a_per_episode_loop(early):
 
 
 # ---- the engine's promises ------------------------------------------------------------------------
+@pytest.mark.integration   # two whole runs on a StarCraft-like map (the default suite keeps to 6 minutes)
 def test_recurrent_q_learning_is_deterministic_and_keeps_to_legal_actions(algo="qmix"):
     """QMIX on terran_5v5 (legal-action masks, 30-step episodes): two runs of 2 seeds are bitwise equal,
     env_steps counts num_envs x max_steps per iteration, losses are finite once learning starts,
