@@ -258,6 +258,23 @@ def test_recurrent_run_is_deterministic_and_resumes_bitwise(tmp_path):
                                rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.integration   # two compiles of a whole run
+def test_a_recurrent_sweep_point_equals_a_separate_run_with_that_value():
+    """PEM+HAPPO with recurrent networks, ``pem.beta`` swept (traced, one compile for both points),
+    against a run with the last point's value baked in: the same metrics; the points differ."""
+    from pemjax.train import make_train
+
+    cfg = load_config("spread", "pem_happo", {**TINY, "total_steps": 80, "sweep": {"pem.beta": [0.0, 0.9]}})
+    train = make_train(cfg)
+    out = jax.jit(jax.vmap(train))(jnp.tile(jax.random.PRNGKey(0)[None], (2, 1)), jnp.zeros(2, jnp.int32),
+                                   train.engine.hparams())
+    alone = jax.jit(make_train(cfg.at_point(cfg.sweep_points()[1])))(jax.random.PRNGKey(0))
+    for k, v in alone["metrics"].items():
+        np.testing.assert_allclose(np.asarray(out["metrics"][k])[1], np.asarray(v), rtol=1e-4, atol=1e-5, err_msg=k)
+    objective = np.asarray(out["metrics"]["actor_objective"])[:, -1]
+    assert not np.allclose(objective[0], objective[1])
+
+
 # ---- learning: a task only a memory solves -------------------------------------------------------
 MEMORY = {"total_steps": 20_000, "num_envs": 16, "rollout_len": 16, "eval_every": 10, "eval_episodes": 32,
           "hidden": [32], "ppo_epoch": 4, "num_minibatch": 2, "critic_epoch": 4, "data_chunk_length": 4,

@@ -298,6 +298,34 @@ def test_a_recurrent_qmix_sweep_point_equals_a_separate_run_with_that_value():
     assert losses[0] != losses[1]
 
 
+@pytest.mark.integration   # a CLI run to its guard
+def test_nan_guard_stops_a_recurrent_qmix_run_with_the_last_good_checkpoint(tmp_path, capsys):
+    """Seed 1's Q networks made NaN just before iteration 5: the guard names the Q loss at iteration
+    5, seed 1; the checkpoints up to iteration 4 stay and nothing final is written."""
+    import json
+
+    from pemjax.cli import main as cli_main
+    from pemjax.host import checkpoint as ckpt
+
+    def wrap(step):
+        def poisoned(state, seed_index):
+            hit = jnp.logical_and(state.iteration + 1 == 5, seed_index == 1)
+            ls = dict(state.learner)
+            ls["params"] = jax.tree_util.tree_map(lambda p: jnp.where(hit, jnp.nan, p), ls["params"])
+            return step(state.replace(learner=ls), seed_index)
+        return poisoned
+
+    over = {**TINY, "checkpoint_every": 2}
+    rc = cli_main(["train", "--env", "memory_cue", "--algo", "qmix", "--seeds", "2", "--steps", "128", "--no-progress",
+                   "--no-plot", "--out", str(tmp_path), *[f"--set={k}={json.dumps(v)}" for k, v in over.items()]],
+                  wrap_step=wrap)
+    err = capsys.readouterr().err.strip()
+    assert rc == 3 and len(err.splitlines()) == 1 and "non-finite q_loss at iteration 5, seed 1" in err, err
+    (run,) = list(tmp_path.iterdir())
+    assert ckpt.valid_iterations(run / "checkpoints") == [2, 4]
+    assert not (run / "summary.json").exists() and not (run / "params.msgpack").exists()
+
+
 # ---- learning: a task only a memory solves -------------------------------------------------------
 MEMORY_Q = {"total_steps": 40_000, "num_envs": 8, "eval_every": 10, "eval_episodes": 32, "hidden": [32],
             "warmup_steps": 0, "epsilon_anneal_steps": 10_000, "batch_episodes": 32, "buffer_episodes": 2000,
