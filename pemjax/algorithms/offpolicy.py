@@ -224,7 +224,8 @@ class OffPolicy:
         """A recurrent DDQN / QMIX iteration, PyMARL's episode runner: every env starts a fresh
         episode and runs ``max_steps`` steps, the agents' hidden states carried (zero at the start);
         the steps after the episode ended (the env auto-resets and goes on) are stored with
-        ``filled = 0`` and counted in ``env_steps`` but not learned from. The ``num_envs`` episodes
+        ``filled = 0`` and counted in ``env_steps`` but not learned from, nor in ``steps_taken`` (the
+        steps really taken, which epsilon's schedule and the warm-up follow). The ``num_envs`` episodes
         go into the buffer as whole items; then, once the warm-up is over and the buffer holds
         ``batch_episodes`` episodes, ``episode_updates`` updates on batches of ``batch_episodes``
         episodes sampled uniformly."""
