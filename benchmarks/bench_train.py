@@ -21,11 +21,14 @@ first evaluation whose team return (mean over seeds) is >= ``--target`` and repo
 to it with and without compilation.
 
 Peers are NOT run here: JaxMARL's IPPO-FF script is not in its pip package, and HARL is PyTorch.
-Their figures were measured on this machine before this project and are printed as quoted
-references, labelled as such.
+JaxMARL's figure was last measured on this machine (its own script, the jaxmarl-ippo-ff settings,
+discrete spread, 1M steps, the whole run with compile included; date and machine in ``PEERS``);
+the whole runs (``--skip-whole-run`` to skip) measure MAPPO and PEM+HAPPO the same way, 1 and 4
+seeds, and the goals compare those. HARL's figure and the time-to-target peer are older quotes,
+labelled as such.
 
     python benchmarks/bench_train.py [--quick] [--algos pem_happo,mappo] [--seeds-list 1,8,32]
-        [--configs jaxmarl-ippo-ff,harl-mpe] [--min-seconds 3] [--skip-time-to-target]
+        [--configs jaxmarl-ippo-ff,harl-mpe] [--min-seconds 3] [--skip-time-to-target] [--skip-whole-run]
 
 Writes ``bench_results/bench_train.json`` (or ``--out``).
 """
@@ -89,13 +92,26 @@ OFFPOLICY_ALGOS = tuple(name for name, s in SPECS.items() if s.family == "offpol
 ALGO_LABEL = {name: s.label for name, s in SPECS.items()}
 
 QUOTED = "quoted, measured before this project, not in this run"
-#: peer figures measured on this 2-core CPU before the project (from the issue text)
+LAST_MEASURED = "last measured for the peer (its code is not in this repository), not in this run"
+#: the peers' figures. JaxMARL's IPPO-FF: its own MPE script (JaxMARL 0.2.0; the script is not in
+#: its pip package), run on this 2-core machine with the jaxmarl-ippo-ff settings on discrete spread,
+#: 1M steps, the whole run's env-steps/s with compile and its loop included; compared with our
+#: whole runs measured the same way in this run (``measure_whole_run``). HARL's HAPPO and the JaxMARL
+#: time-to-target are older quotes from before the project (no date or load known).
 PEERS = {
-    "jaxmarl_ippo_ff_1seed": {"steps_per_s": 4.6e4, "label": "JaxMARL IPPO-FF, 1 seed"},
-    "jaxmarl_ippo_ff_4seeds": {"steps_per_s": 4.9e4, "label": "JaxMARL IPPO-FF, 4 vmapped seeds (sum)"},
-    "harl_happo_torch": {"steps_per_s": 1.3e3, "label": "HARL HAPPO (PyTorch)"},
-    "jaxmarl_ippo_ff_to_-70": {"env_steps": 1.2e6, "wall_s": 30.0, "label": "JaxMARL IPPO-FF to -70"},
+    "jaxmarl_ippo_ff_1seed": {"steps_per_s": 15_371, "label": "JaxMARL IPPO-FF, 1 seed, whole run",
+                              "source": LAST_MEASURED, "date": "2026-12-21",
+                              "machine": "this 2-core AMD EPYC development machine, load average about 2.7"},
+    "jaxmarl_ippo_ff_4seeds": {"steps_per_s": 25_510, "label": "JaxMARL IPPO-FF, 4 vmapped seeds (sum), whole run",
+                               "source": LAST_MEASURED, "date": "2026-12-21",
+                               "machine": "this 2-core AMD EPYC development machine, load average about 2.7"},
+    "harl_happo_torch": {"steps_per_s": 1.3e3, "label": "HARL HAPPO (PyTorch)", "source": QUOTED},
+    "jaxmarl_ippo_ff_to_-70": {"env_steps": 1.2e6, "wall_s": 30.0, "label": "JaxMARL IPPO-FF to -70",
+                               "source": QUOTED},
 }
+#: our whole runs beside the JaxMARL figures: its settings on discrete spread, this many steps per seed
+WHOLE_RUN_STEPS = 1_000_000
+WHOLE_RUN_SEEDS = (1, 4)
 
 
 # ---- machine ---------------------------------------------------------------------------------------
@@ -243,11 +259,43 @@ def prefill_iterations(cfg) -> int:
 
 
 def peer_for(config_name: str, seeds: int) -> Optional[str]:
-    if config_name == "jaxmarl-ippo-ff":
-        return "jaxmarl_ippo_ff_1seed" if seeds == 1 else "jaxmarl_ippo_ff_4seeds"
+    """The peer figure a steady-state row stands beside (JaxMARL's is a whole-run figure: it stands
+    beside ``measure_whole_run``'s rows instead)."""
     if config_name == "harl-mpe":
         return "harl_happo_torch"
     return None
+
+
+def measure_whole_run(algo: str, seeds: int, steps: int, overrides: Dict[str, Any]) -> Dict[str, Any]:
+    """A whole training run as the CLI runs it and as JaxMARL's figure was taken: the
+    jaxmarl-ippo-ff settings on discrete spread, ``steps`` per seed, ``seeds`` vmapped, wall time
+    from tracing to the last result (compile, evaluations and the loop included)."""
+    cfg = make_config("jaxmarl-ippo-ff", algo, {"env_kwargs": {"continuous": False}, **overrides,
+                                                "seeds": seeds, "total_steps": steps})
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    with Watchdog(HANG_TIMEOUT[0], f"whole run {algo} x{seeds}"):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(jax.jit(jax.vmap(make_train(cfg)))(keys, jnp.arange(seeds)))
+        wall = time.perf_counter() - t0
+    total = cfg.num_iterations * cfg.iteration_steps * seeds
+    key = "jaxmarl_ippo_ff_1seed" if seeds == 1 else "jaxmarl_ippo_ff_4seeds" if seeds == 4 else None
+    return {"config": "jaxmarl-ippo-ff (discrete)", "algo": algo, "seeds": seeds, "steps_per_seed": total // seeds,
+            "wall_s": wall, "steps_per_s": total / wall, "peer": key,
+            "final_eval_return": float(np.mean(np.asarray(out["eval"]["eval_return"])[:, -1]))}
+
+
+def whole_run_table(rows: Sequence[Dict[str, Any]], comparable: bool = True) -> str:
+    lines = ["| config | algo | seeds | steps per seed | wall s (compile included) | env-steps/s (all seeds) | "
+             f"peer ({LAST_MEASURED}) | ours/peer |", "|---|---|---:|---:|---:|---:|---|---:|"]
+    for r in rows:
+        peer = PEERS.get(r["peer"]) if r["peer"] else None
+        ratio = f"{r['steps_per_s'] / peer['steps_per_s']:.2f}x" if peer else "—"
+        if peer and not comparable:
+            ratio += " (config changed by --set)"
+        peer_txt = f"{peer['label']}: {fmt_rate(peer['steps_per_s'])} ({peer['date']}, {peer['machine']})" if peer else "—"
+        lines.append(f"| {r['config']} | {ALGO_LABEL.get(r['algo'], r['algo'])} | {r['seeds']} | {r['steps_per_seed']:,} | "
+                     f"{r['wall_s']:.1f} | {fmt_rate(r['steps_per_s'])} | {peer_txt} | {ratio} |")
+    return "\n".join(lines)
 
 
 # ---- time to target --------------------------------------------------------------------------------
@@ -391,7 +439,8 @@ def ttt_table(rows: Sequence[Dict[str, Any]]) -> str:
 
 
 def goals(tp: Sequence[Dict[str, Any]], ttt: Sequence[Dict[str, Any]], target: float,
-          comparable: bool = True, off: Sequence[Dict[str, Any]] = ()) -> List[Dict[str, Any]]:
+          comparable: bool = True, off: Sequence[Dict[str, Any]] = (),
+          whole: Sequence[Dict[str, Any]] = ()) -> List[Dict[str, Any]]:
     """Pass/fail of the issue's goals; a goal whose measurement was not run is 'not measured', and
     none is judged when --set changed the named configurations (``comparable`` False)."""
     def rate(config, algo, seeds=1):
@@ -413,12 +462,14 @@ def goals(tp: Sequence[Dict[str, Any]], ttt: Sequence[Dict[str, Any]], target: f
         out.append({"goal": name, "config": config, "measured": measured, "threshold": threshold,
                     "unit": unit, "status": status})
 
-    jm = PEERS["jaxmarl_ippo_ff_1seed"]["steps_per_s"]
     harl = PEERS["harl_happo_torch"]["steps_per_s"]
-    add("MAPPO 1 seed >= 1.5x JaxMARL IPPO-FF (4.6e4, quoted)", "jaxmarl-ippo-ff",
-        rate("jaxmarl-ippo-ff", "mappo"), 1.5 * jm, unit="env-steps/s")
-    add("PEM+HAPPO 1 seed >= 1.0x JaxMARL IPPO-FF (4.6e4, quoted)", "jaxmarl-ippo-ff",
-        rate("jaxmarl-ippo-ff", "pem_happo"), 1.0 * jm, unit="env-steps/s")
+    for algo, factor in (("mappo", 1.5), ("pem_happo", 1.2)):
+        for seeds, key in ((1, "jaxmarl_ippo_ff_1seed"), (4, "jaxmarl_ippo_ff_4seeds")):
+            r = next((r for r in whole if (r["algo"], r["seeds"]) == (algo, seeds)), None)
+            peer = PEERS[key]
+            add(f"{ALGO_LABEL[algo]} {seeds} seed{'s' if seeds > 1 else ''}, whole run, >= {factor}x JaxMARL IPPO-FF "
+                f"({peer['steps_per_s']:,}, last measured {peer['date']})", "jaxmarl-ippo-ff (discrete)",
+                None if r is None else r["steps_per_s"], factor * peer["steps_per_s"], unit="env-steps/s")
     for algo in ("pem_happo", "mappo"):
         add(f"{ALGO_LABEL[algo]} 1 seed >= 10x HARL HAPPO (1.3e3, quoted)", "harl-mpe",
             rate("harl-mpe", algo), 10 * harl, unit="env-steps/s")
@@ -498,6 +549,11 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="timed seconds per measurement, after compile and a warm-up call (default 3; --quick 1.5)")
     p.add_argument("--quick", action="store_true", help="1 and 8 seeds only, shorter timing")
     p.add_argument("--skip-time-to-target", action="store_true", help="throughput only")
+    p.add_argument("--skip-whole-run", action="store_true",
+                   help="skip the whole runs (MAPPO / PEM+HAPPO, 1 and 4 seeds, 1M steps each, compile included) "
+                        "that stand beside JaxMARL's whole-run figure")
+    p.add_argument("--whole-run-steps", type=float, default=WHOLE_RUN_STEPS,
+                   help=f"steps per seed of each whole run (default {WHOLE_RUN_STEPS:.0e}, as JaxMARL's figure)")
     p.add_argument("--target", type=float, default=-70.0, help="eval team return to reach (default -70)")
     p.add_argument("--ttt-cap", type=float, default=3e6, help="time-to-target: env steps cap per seed (default 3e6)")
     p.add_argument("--ttt-eval-every", type=int, default=5, help="time-to-target: evaluate every N iterations")
@@ -523,6 +579,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     if not (a.ttt_cap >= 1 and float(a.ttt_cap).is_integer()):
         _fail(f"--ttt-cap {a.ttt_cap} must be a whole number of env steps >= 1 (e.g. 3e6)")
     a.ttt_cap = int(a.ttt_cap)
+    if not (a.whole_run_steps >= 1 and float(a.whole_run_steps).is_integer()):
+        _fail(f"--whole-run-steps {a.whole_run_steps} must be a whole number of env steps >= 1 (e.g. 1e6)")
+    a.whole_run_steps = int(a.whole_run_steps)
     if not a.hang_timeout > 0:
         _fail(f"--hang-timeout {a.hang_timeout} must be > 0 seconds")
     for flag, v in (("--ttt-eval-every", a.ttt_eval_every), ("--ttt-seeds", a.ttt_seeds)):
@@ -578,6 +637,15 @@ def main(argv=None) -> int:
                   f"{fmt_rate(r['updates_per_s'])} updates/s (compile {r['compile_s']:.1f} s, {r['calls']} calls x "
                   f"{r['iters_per_call']} it)", flush=True)
 
+    whole: List[Dict[str, Any]] = []
+    if not a.skip_whole_run:
+        for algo in [x for x in ("mappo", "pem_happo") if x in a.algos]:
+            for seeds in WHOLE_RUN_SEEDS:
+                r = measure_whole_run(algo, seeds, a.whole_run_steps, a.overrides)
+                whole.append(r)
+                print(f"  whole run, jaxmarl-ippo-ff (discrete){tag} {ALGO_LABEL[algo]} x{seeds}: "
+                      f"{fmt_rate(r['steps_per_s'])} env-steps/s ({r['wall_s']:.1f} s, compile included)", flush=True)
+
     ttt: List[Dict[str, Any]] = []
     if not a.skip_time_to_target:
         for algo in [x for x in ("mappo", "pem_happo") if x in a.algos] or a.algos[:1]:
@@ -588,7 +656,7 @@ def main(argv=None) -> int:
                      if r["reached"] else f"not reached within {r['cap_steps']:,} steps")
             print(f"  time to {a.target:g}: jaxmarl-ippo-ff{tag} {ALGO_LABEL.get(algo, algo)}: {state}", flush=True)
 
-    g = goals(tp, ttt, a.target, comparable=not a.overrides, off=off)
+    g = goals(tp, ttt, a.target, comparable=not a.overrides, off=off, whole=whole)
     load_end = load_average()
     print(f"\n## Training throughput on {envs} (env-steps/s; config named per row, harl-smac* on protoss_5v5{tag})\n")
     print(throughput_table(tp, comparable=not a.overrides))
@@ -596,19 +664,24 @@ def main(argv=None) -> int:
         print(f"\n## Off-policy training throughput on {ENV} ({OFFPOLICY_CONFIG}: the mpe.toml [algo.<name>] "
               f"tables, HARL's off-policy settings, timed past the warm-up{tag})\n")
         print(offpolicy_table(off))
+    if whole:
+        print(f"\n## Whole runs beside JaxMARL's whole-run figure (jaxmarl-ippo-ff settings, discrete {ENV}, "
+              f"{a.whole_run_steps:,} steps per seed, compile included{tag})\n")
+        print(whole_run_table(whole, comparable=not a.overrides))
     if ttt:
         print(f"\n## Wall time to eval team return >= {a.target:g} ({ENV}, eval every {a.ttt_eval_every} "
               f"iterations){tag}\n")
         print(ttt_table(ttt))
     print("\n## Goals\n")
     print(goals_table(g))
-    print(f"\nPeer figures are {QUOTED}. Machine shared with other work: load average "
+    print(f"\nJaxMARL's figures are {LAST_MEASURED}; HARL's and the time-to-target peer are {QUOTED}. "
+          f"Machine shared with other work: load average "
           f"{load_start} at start, {load_end} at end (1/5/15 min).")
 
     out = Path(a.out)
     result = {"env": ENV, "machine": info, "load_average_start": load_start, "load_average_end": load_end,
               "args": {k: v for k, v in vars(a).items()}, "configs": {c: CONFIGS[c] for c in a.configs},
-              "peers_quoted": {"note": QUOTED, **PEERS}, "throughput": tp, "offpolicy_throughput": off,
+              "peers": PEERS, "throughput": tp, "offpolicy_throughput": off, "whole_run": whole,
               "time_to_target": ttt, "goals": g}
     write_json(out, _finite(result), default=str)
     print(f"wrote {out}")

@@ -98,17 +98,20 @@ def test_bench_train_goals_judge_thresholds():
     ttt = [{"algo": "mappo", "reached": True, "wall_s_incl_compile": 15.0, "sustained_wall_s_incl_compile": 59.0,
             "compile_s": 10.0},
            {"algo": "pem_happo", "reached": True, "wall_s_incl_compile": 20.0, "compile_s": 10.0}]  # never stays
+    whole = [{"algo": "mappo", "seeds": 1, "steps_per_s": 2.4e4}, {"algo": "pem_happo", "seeds": 1, "steps_per_s": 1.8e4}]
     status = {g["goal"].split(" >=")[0].split(" reaches")[0] + "|" + g["config"]: g["status"]
-              for g in bt.goals(tp, ttt, -70.0)}
-    # 7.0e4 >= 1.5 * 4.6e4 = 6.9e4; 4.5e4 < 4.6e4; harl-mpe rows absent; max compile 61 s > 60 s
-    assert status["MAPPO 1 seed|jaxmarl-ippo-ff"] == "PASS"
-    assert status["PEM+HAPPO 1 seed|jaxmarl-ippo-ff"] == "FAIL"
+              for g in bt.goals(tp, ttt, -70.0, whole=whole)}
+    # whole runs against JaxMARL's last measured whole-run figures: 2.4e4 >= 1.5 x 15,371 = 23,057;
+    # 1.8e4 < 1.2 x 15,371 = 18,445; the 4-seed runs absent; harl-mpe rows absent; max compile 61 s > 60 s
+    assert status["MAPPO 1 seed, whole run,|jaxmarl-ippo-ff (discrete)"] == "PASS"
+    assert status["PEM+HAPPO 1 seed, whole run,|jaxmarl-ippo-ff (discrete)"] == "FAIL"
+    assert status["MAPPO 4 seeds, whole run,|jaxmarl-ippo-ff (discrete)"] == "not measured"
     assert status["PEM+HAPPO 1 seed|harl-mpe"] == "not measured"
     assert status["every compile <= 60 s (max over all compiles)|all"] == "FAIL"
     assert status["MAPPO|jaxmarl-ippo-ff"] == "PASS"
     assert status["PEM+HAPPO|jaxmarl-ippo-ff"] == "FAIL"  # crossed once but never stayed: a miss
     # with --set overrides nothing measured is judged against the quoted peers
-    judged = [g["status"] for g in bt.goals(tp, ttt, -70.0, comparable=False) if g["measured"] is not None]
+    judged = [g["status"] for g in bt.goals(tp, ttt, -70.0, comparable=False, whole=whole) if g["measured"] is not None]
     assert len(judged) == 5 and all(st.startswith("n/a") for st in judged)
 
 
@@ -141,7 +144,7 @@ def test_bench_train_tiny_run(tmp_path, capsys):
             "--skip-time-to-target", "--set", "num_envs=2", "--set", "rollout_len=8", "--set", "hidden=[8]",
             "--set", "num_minibatch=2", "--set", "critic_num_minibatch=2", "--set", "eval_episodes=2",
             "--offpolicy-algos", "qmix", "--offpolicy-seeds", "2", "--set", "train_interval=4",
-            "--set", "buffer_size=64", "--set", "replay_batch_size=8", "--out", str(out)]
+            "--set", "buffer_size=64", "--set", "replay_batch_size=8", "--whole-run-steps", "32", "--out", str(out)]
     assert _load("benchmarks/bench_train.py").main(argv) == 0
     stdout = capsys.readouterr().out
     assert "| jaxmarl-ippo-ff | MAPPO | 2 | 10 |" in stdout
@@ -159,6 +162,9 @@ def test_bench_train_tiny_run(tmp_path, capsys):
     assert "| harl-mpe-offpolicy | QMIX | 2 |" in stdout
     assert res["machine"]["jax_version"] == jax.__version__ and res["machine"]["backend"] == jax.default_backend()
     assert all(g["status"] in ("not measured", "n/a (configs changed by --set)") for g in res["goals"])
+    # the whole runs (MAPPO, 1 and 4 seeds, 2 iterations of 2 envs x 8 steps each) beside JaxMARL's figure
+    assert [(r["algo"], r["seeds"], r["steps_per_seed"]) for r in res["whole_run"]] == [("mappo", 1, 32), ("mappo", 4, 32)]
+    assert "last measured for the peer" in stdout and "(config changed by --set)" in stdout
 
 
 @pytest.mark.slow   # three training processes; the distributed results themselves: tests/test_distributed.py
