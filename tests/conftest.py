@@ -123,3 +123,45 @@ def _xla_optimisation_level(request):
         yield
     finally:
         jax.config.update("jax_disable_most_optimizations", before)
+
+
+def train_and_resume_from_the_last_but_one_checkpoint(cfg, tmp_path, every: int):
+    """Train ``cfg`` (checkpoints every ``every`` iterations), copy the run, drop its newest
+    checkpoint and resume the copy: both must end with the same params and metrics bytes. Returns
+    the first run's result (``run_training``'s dict)."""
+    import shutil
+
+    from pemjax.host.runner import run_training
+
+    res = run_training(cfg, out_root=tmp_path / "runs", progress=False, plot=False)
+    run = res["run_dir"]
+    again = tmp_path / "again"
+    shutil.copytree(run, again)
+    last = max(int(p.name) for p in (again / "checkpoints").iterdir() if p.name.isdigit())
+    shutil.rmtree(again / "checkpoints" / str(last))
+    (again / "checkpoints" / f"{last}.manifest.json").unlink()
+    res2 = run_training(cfg, progress=False, plot=False, resume=again)
+    assert res2["summary"]["resumed_from_iteration"] == last - every
+    assert (again / "params.msgpack").read_bytes() == (run / "params.msgpack").read_bytes()
+    assert (again / "metrics.jsonl").read_bytes() == (run / "metrics.jsonl").read_bytes()
+    return res
+
+
+def assert_the_last_sweep_point_equals_a_separate_run(cfg, metric: str) -> None:
+    """``cfg`` with a two-point sweep, all points in one compiled call, against a run with the last
+    point's values baked in: the same metrics; ``metric``'s last values differ between the points."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from pemjax.train import make_train
+
+    train = make_train(cfg)
+    n = len(cfg.sweep_points())
+    out = jax.jit(jax.vmap(train))(jnp.tile(jax.random.PRNGKey(0)[None], (n, 1)), jnp.zeros(n, jnp.int32),
+                                   train.engine.hparams())
+    alone = jax.jit(make_train(cfg.at_point(cfg.sweep_points()[-1])))(jax.random.PRNGKey(0))
+    for k, v in alone["metrics"].items():
+        np.testing.assert_allclose(np.asarray(out["metrics"][k])[-1], np.asarray(v), rtol=1e-4, atol=1e-5, err_msg=k)
+    last = np.asarray(out["metrics"][metric])[:, -1]
+    assert not np.allclose(last[0], last[-1]), last

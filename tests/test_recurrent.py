@@ -2,13 +2,13 @@
 a sequence, the chunked training inputs against the rollout that produced them, the keys' errors,
 and a recurrent run's determinism and bitwise resume."""
 import functools
-import shutil
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import assert_the_last_sweep_point_equals_a_separate_run, train_and_resume_from_the_last_but_one_checkpoint
 from pemjax.config import ConfigError, load_config
 
 TINY = {"total_steps": 120, "num_envs": 4, "rollout_len": 10, "eval_every": 2, "eval_episodes": 2,
@@ -217,22 +217,11 @@ def test_smac_table2_recurrent_flag_gives_harls_recurrent_settings_on_top_of_the
 # ---- a recurrent run: deterministic, evaluated with its state, resumed bitwise ---------------------
 @pytest.mark.integration   # two runs, a checkpoint resume and the exported policy: the integration suite
 def test_recurrent_run_is_deterministic_and_resumes_bitwise(tmp_path):
-    from pemjax.host.runner import run_training
-
     cfg = load_config("spread", "pem_happo", {**TINY, "total_steps": 240, "checkpoint_every": 2, "seeds": 2})
-    res = run_training(cfg, out_root=tmp_path / "runs", progress=False, plot=False)
+    res = train_and_resume_from_the_last_but_one_checkpoint(cfg, tmp_path, every=2)
     run = res["run_dir"]
     ev = np.asarray(res["output"]["eval"]["eval_return"])
     assert np.isfinite(ev).all() and ev.shape[0] == 2 and not np.array_equal(ev[0], ev[1])
-    again = tmp_path / "again"
-    shutil.copytree(run, again)
-    last = max(int(p.name) for p in (again / "checkpoints").iterdir() if p.name.isdigit())
-    shutil.rmtree(again / "checkpoints" / str(last))
-    (again / "checkpoints" / f"{last}.manifest.json").unlink()
-    res2 = run_training(cfg, progress=False, plot=False, resume=again)
-    assert res2["summary"]["resumed_from_iteration"] == last - 2
-    assert (again / "params.msgpack").read_bytes() == (run / "params.msgpack").read_bytes()
-    assert (again / "metrics.jsonl").read_bytes() == (run / "metrics.jsonl").read_bytes()
 
     # the exported policy carries the hidden state: stepping it through an episode gives the
     # actions the network gives the whole observation sequence from a zero state
@@ -262,17 +251,8 @@ def test_recurrent_run_is_deterministic_and_resumes_bitwise(tmp_path):
 def test_a_recurrent_sweep_point_equals_a_separate_run_with_that_value():
     """PEM+HAPPO with recurrent networks, ``pem.beta`` swept (traced, one compile for both points),
     against a run with the last point's value baked in: the same metrics; the points differ."""
-    from pemjax.train import make_train
-
     cfg = load_config("spread", "pem_happo", {**TINY, "total_steps": 80, "sweep": {"pem.beta": [0.0, 0.9]}})
-    train = make_train(cfg)
-    out = jax.jit(jax.vmap(train))(jnp.tile(jax.random.PRNGKey(0)[None], (2, 1)), jnp.zeros(2, jnp.int32),
-                                   train.engine.hparams())
-    alone = jax.jit(make_train(cfg.at_point(cfg.sweep_points()[1])))(jax.random.PRNGKey(0))
-    for k, v in alone["metrics"].items():
-        np.testing.assert_allclose(np.asarray(out["metrics"][k])[1], np.asarray(v), rtol=1e-4, atol=1e-5, err_msg=k)
-    objective = np.asarray(out["metrics"]["actor_objective"])[:, -1]
-    assert not np.allclose(objective[0], objective[1])
+    assert_the_last_sweep_point_equals_a_separate_run(cfg, "actor_objective")
 
 
 # ---- learning: a task only a memory solves -------------------------------------------------------

@@ -4,13 +4,12 @@ episodes against what the environment did (lengths, padding, terminal flags, the
 observations), the update's loss against a per-episode Python loop, legal actions on a map with
 masks, determinism, the keys' errors, the exported policy and a bitwise resume; and (slow) a task
 only a memory solves."""
-import shutil
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import assert_the_last_sweep_point_equals_a_separate_run, train_and_resume_from_the_last_but_one_checkpoint
 from envs.memory import MemoryCue
 from envs.wrappers import AutoResetWrapper, EpisodeStatsWrapper
 from pemjax.algorithms.agent_nets import AgentRNN
@@ -248,22 +247,12 @@ def test_recurrent_q_config_errors_are_one_line(over, needle):
 
 @pytest.mark.integration   # a run, a checkpoint resume and the exported policy: the integration suite
 def test_recurrent_qmix_resumes_bitwise_and_exports_a_policy_with_its_state(tmp_path):
-    from pemjax.host.runner import run_training
     from pemjax.policy import load_policy
 
     cfg = load_config("memory_cue", "qmix", {**TINY, "total_steps": 320, "checkpoint_every": 2, "seeds": 2,
                                              "warmup_steps": 16})
-    res = run_training(cfg, out_root=tmp_path / "runs", progress=False, plot=False)
+    res = train_and_resume_from_the_last_but_one_checkpoint(cfg, tmp_path, every=2)
     run = res["run_dir"]
-    again = tmp_path / "again"
-    shutil.copytree(run, again)
-    last = max(int(p.name) for p in (again / "checkpoints").iterdir() if p.name.isdigit())
-    shutil.rmtree(again / "checkpoints" / str(last))
-    (again / "checkpoints" / f"{last}.manifest.json").unlink()
-    res2 = run_training(cfg, progress=False, plot=False, resume=again)
-    assert res2["summary"]["resumed_from_iteration"] == last - 2
-    assert (again / "params.msgpack").read_bytes() == (run / "params.msgpack").read_bytes()
-    assert (again / "metrics.jsonl").read_bytes() == (run / "metrics.jsonl").read_bytes()
 
     # the exported policy, stepped through an episode, acts as the greedy sequence pass does
     act, env = load_policy(run, seed=1)
@@ -285,17 +274,8 @@ def test_recurrent_qmix_resumes_bitwise_and_exports_a_policy_with_its_state(tmp_
 def test_a_recurrent_qmix_sweep_point_equals_a_separate_run_with_that_value():
     """``td_lambda`` swept (traced, one compile for both points) against a run with the last point's
     value baked in: the same metrics; the two points train differently."""
-    from pemjax.train import make_train
-
     cfg = load_config("memory_cue", "qmix", {**TINY, "total_steps": 160, "sweep": {"td_lambda": [0.0, 0.8]}})
-    train = make_train(cfg)
-    out = jax.jit(jax.vmap(train))(jnp.tile(jax.random.PRNGKey(0)[None], (2, 1)), jnp.zeros(2, jnp.int32),
-                                   train.engine.hparams())
-    alone = jax.jit(make_train(cfg.at_point(cfg.sweep_points()[1])))(jax.random.PRNGKey(0))
-    for k, v in alone["metrics"].items():
-        np.testing.assert_allclose(np.asarray(out["metrics"][k])[1], np.asarray(v), rtol=1e-4, atol=1e-5, err_msg=k)
-    losses = np.asarray(out["metrics"]["q_loss"])[:, -1]
-    assert losses[0] != losses[1]
+    assert_the_last_sweep_point_equals_a_separate_run(cfg, "q_loss")
 
 
 @pytest.mark.integration   # a CLI run to its guard
