@@ -165,3 +165,19 @@ def assert_the_last_sweep_point_equals_a_separate_run(cfg, metric: str) -> None:
         np.testing.assert_allclose(np.asarray(out["metrics"][k])[-1], np.asarray(v), rtol=1e-4, atol=1e-5, err_msg=k)
     last = np.asarray(out["metrics"][metric])[:, -1]
     assert not np.allclose(last[0], last[-1]), last
+
+
+def nan_learner_entry_before(entry: str, iteration: int, seed: int):
+    """A ``wrap_step`` that makes the off-policy learner's ``entry`` (``"critic"``, ``"params"``, ...)
+    NaN for run ``seed`` just before iteration ``iteration``."""
+    import jax
+    import jax.numpy as jnp
+
+    def wrap(step):
+        def poisoned(state, seed_index):
+            hit = jnp.logical_and(state.iteration + 1 == iteration, seed_index == seed)
+            ls = dict(state.learner)
+            ls[entry] = jax.tree_util.tree_map(lambda p: jnp.where(hit, jnp.nan, p), ls[entry])
+            return step(state.replace(learner=ls), seed_index)
+        return poisoned
+    return wrap

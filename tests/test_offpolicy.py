@@ -14,7 +14,7 @@ import numpy as np
 import optax
 import pytest
 
-from conftest import start_cli
+from conftest import nan_learner_entry_before, start_cli
 from pemjax.algorithms.agent_nets import polyak
 from pemjax.algorithms.offpolicy import OffPolicy
 from pemjax.config import ConfigError, load_config
@@ -586,14 +586,7 @@ def test_nan_guard_stops_an_off_policy_run_with_the_last_good_checkpoint(tmp_pat
     from pemjax.host import checkpoint as ckpt
     from pemjax.cli import main as cli_main
 
-    def wrap(step):
-        def poisoned(state, seed_index):
-            hit = jnp.logical_and(state.iteration + 1 == 5, seed_index == 1)
-            ls = dict(state.learner)
-            ls["critic"] = jax.tree_util.tree_map(lambda p: jnp.where(hit, jnp.nan, p), ls["critic"])
-            return step(state.replace(learner=ls), seed_index)
-        return poisoned
-
+    wrap = nan_learner_entry_before("critic", iteration=5, seed=1)
     over = {**TINY, "checkpoint_every": 2}
     over.pop("total_steps")
     rc = cli_main(["train", "--env", "spread", "--algo", "matd3", "--seeds", "2", "--steps", "240", "--no-progress",

@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import assert_the_last_sweep_point_equals_a_separate_run, train_and_resume_from_the_last_but_one_checkpoint
+from conftest import (assert_the_last_sweep_point_equals_a_separate_run, nan_learner_entry_before,
+                      train_and_resume_from_the_last_but_one_checkpoint)
 from envs.memory import MemoryCue
 from envs.wrappers import AutoResetWrapper, EpisodeStatsWrapper
 from pemjax.algorithms.agent_nets import AgentRNN
@@ -287,14 +288,7 @@ def test_nan_guard_stops_a_recurrent_qmix_run_with_the_last_good_checkpoint(tmp_
     from pemjax.cli import main as cli_main
     from pemjax.host import checkpoint as ckpt
 
-    def wrap(step):
-        def poisoned(state, seed_index):
-            hit = jnp.logical_and(state.iteration + 1 == 5, seed_index == 1)
-            ls = dict(state.learner)
-            ls["params"] = jax.tree_util.tree_map(lambda p: jnp.where(hit, jnp.nan, p), ls["params"])
-            return step(state.replace(learner=ls), seed_index)
-        return poisoned
-
+    wrap = nan_learner_entry_before("params", iteration=5, seed=1)
     over = {**TINY, "checkpoint_every": 2}
     rc = cli_main(["train", "--env", "memory_cue", "--algo", "qmix", "--seeds", "2", "--steps", "128", "--no-progress",
                    "--no-plot", "--out", str(tmp_path), *[f"--set={k}={json.dumps(v)}" for k, v in over.items()]],
